@@ -1,0 +1,27 @@
+"""The project's names, in one place, so that code, datasets and docs agree.
+
+Joint order is the motor ID order on the OpenRB-150 bus (IDs 1..4), which is also the column order of the
+paper's ``joint_data`` arrays.
+"""
+
+JOINTS: tuple[str, ...] = ("left_proximal", "left_distal", "right_proximal", "right_distal")
+MOTOR_IDS: dict[str, int] = {name: i + 1 for i, name in enumerate(JOINTS)}
+
+# Sensor names double as camera keys: ``observation.images.tactile_left`` in a recorded dataset.
+TACTILE_LEFT = "tactile_left"  # calibrated: its images also give the wrench
+TACTILE_RIGHT = "tactile_right"  # uncalibrated: flow only
+TACTILE_SENSORS: tuple[str, ...] = (TACTILE_LEFT, TACTILE_RIGHT)
+
+WRENCH_AXES: tuple[str, ...] = ("fx", "fy", "fz", "tx", "ty", "tz")  # fx is the sensor's normal
+WRENCH_FEATURES: tuple[str, ...] = tuple(f"{TACTILE_LEFT}.{axis}" for axis in WRENCH_AXES)
+
+POSITION_FEATURES: tuple[str, ...] = tuple(f"{joint}.pos" for joint in JOINTS)
+CURRENT_FEATURES: tuple[str, ...] = tuple(f"{joint}.current" for joint in JOINTS)
+# The order in which the robot reports its float observations, hence the names of ``observation.state``.
+STATE_FEATURES: tuple[str, ...] = POSITION_FEATURES + CURRENT_FEATURES + WRENCH_FEATURES
+
+FLOW_FEATURES: dict[str, str] = {sensor: f"observation.flow.{sensor}" for sensor in TACTILE_SENSORS}
+FLOW_SHAPE: tuple[int, int, int] = (2, 96, 128)  # magnitude, angle; 768x1024 pooled by 8
+
+NUM_CLASSES = 4  # 0, 1, 2 or 3 layers, as in the paper
+FPS = 10  # the paper's data rate

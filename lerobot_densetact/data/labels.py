@@ -1,0 +1,45 @@
+"""The episode label: its task string, e.g. ``cloth: 2 layers``.
+
+The label travels as LeRobot's task string, never as an observation, so that no model can read it. This
+module is the only place that writes or parses it.
+"""
+
+import re
+from dataclasses import dataclass
+
+MAX_LAYERS = 5  # the paper's classes are 0..3; the simulator goes further for change-detection work
+
+_TASK_RE = re.compile(r"^\s*([a-z][a-z0-9_\-]*)\s*:\s*(\d+)\s+layers?\s*$")
+
+
+@dataclass(frozen=True)
+class Label:
+    material: str
+    layers: int
+
+
+def format_task(material: str, layers: int) -> str:
+    """The task string for ``layers`` layers of ``material``: ``cloth: 1 layer``, ``paper: 3 layers``."""
+    label = Label(material, layers)
+    _validate(label, text=f"{material!r}, {layers!r}")
+    return f"{material}: {layers} layer" + ("" if layers == 1 else "s")
+
+
+def parse_task(task: str) -> Label:
+    """Parse a task string written by :func:`format_task`; raise a ValueError that shows the format."""
+    match = _TASK_RE.match(task.lower()) if isinstance(task, str) else None
+    if match is None:
+        raise ValueError(
+            f"Cannot read a layer label from the task {task!r}. Expected '<material>: <n> layers', "
+            f"for example 'cloth: 2 layers' or 'paper: 1 layer' (n from 0 to {MAX_LAYERS})."
+        )
+    label = Label(match.group(1), int(match.group(2)))
+    _validate(label, text=repr(task))
+    return label
+
+
+def _validate(label: Label, text: str) -> None:
+    if not re.fullmatch(r"[a-z][a-z0-9_\-]*", str(label.material)):
+        raise ValueError(f"Invalid material in {text}: use a lower-case word such as 'cloth' or 'paper'.")
+    if not isinstance(label.layers, int) or not 0 <= label.layers <= MAX_LAYERS:
+        raise ValueError(f"Invalid layer count in {text}: it must be an integer from 0 to {MAX_LAYERS}.")
