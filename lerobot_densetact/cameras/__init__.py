@@ -1,0 +1,3 @@
+from .densetact import DenseTactCamera, DenseTactCameraConfig
+
+__all__ = ["DenseTactCamera", "DenseTactCameraConfig"]

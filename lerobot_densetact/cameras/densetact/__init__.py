@@ -1,0 +1,4 @@
+from .camera_densetact import DenseTactCamera, FrameSource
+from .configuration_densetact import DenseTactCameraConfig
+
+__all__ = ["DenseTactCamera", "DenseTactCameraConfig", "FrameSource"]

@@ -1,0 +1,193 @@
+"""DenseTact 2.0 camera: LeRobot's camera interface over a frame source.
+
+A frame source is where pictures of the gel come from: a V4L2 capture on hardware, or the simulated world
+(``lerobot_densetact.sim.session``). The camera itself only adds what LeRobot expects of a camera: a
+background reader, ``read`` / ``async_read`` / ``read_latest``, and clear errors. The calibrated sensor's
+wrench is read with the frame it belongs to, so that an observation never pairs an image with a force from
+another instant.
+"""
+
+import logging
+import time
+from threading import Event, Lock, Thread
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+from lerobot.cameras.camera import Camera
+from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
+
+from .configuration_densetact import DenseTactCameraConfig
+
+logger = logging.getLogger(__name__)
+
+
+class FrameSource(Protocol):
+    def grab(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """Block until the next frame; return it as RGB (H, W, 3) uint8 with its wrench (6,) or None."""
+
+    def close(self) -> None: ...
+
+
+class V4L2FrameSource:
+    """A DenseTact on a V4L2 device, configured as the paper did (MJPG, fixed exposure)."""
+
+    def __init__(self, config: DenseTactCameraConfig):
+        cv2.setNumThreads(1)
+        self.name = str(config.index_or_path)
+        self.capture = cv2.VideoCapture(config.index_or_path, cv2.CAP_V4L2)
+        if not self.capture.isOpened():
+            self.capture.release()
+            raise ConnectionError(
+                f"Could not open the DenseTact camera at {config.index_or_path!r}. Check that the sensor is "
+                "plugged in and not used by another program; `lerobot-find-cameras opencv` lists the cameras."
+            )
+        self.capture.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*config.fourcc))
+        self.capture.set(cv2.CAP_PROP_FRAME_WIDTH, config.width)
+        self.capture.set(cv2.CAP_PROP_FRAME_HEIGHT, config.height)
+        self.capture.set(cv2.CAP_PROP_FPS, config.fps)
+        if config.exposure is not None:
+            self.capture.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2 "manual mode"
+            self.capture.set(cv2.CAP_PROP_EXPOSURE, config.exposure)
+        size = (int(self.capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self.capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        if size != (config.width, config.height):
+            self.capture.release()
+            raise RuntimeError(
+                f"DenseTact camera {self.name} gives {size[0]}x{size[1]} frames, not the configured "
+                f"{config.width}x{config.height}; set `width`/`height` to a mode the camera supports."
+            )
+        self.estimator = None
+        if config.wrench_checkpoint is not None:
+            from lerobot_densetact.tactile.wrench import WrenchEstimator
+
+            self.estimator = WrenchEstimator.from_checkpoint(config.wrench_checkpoint)
+
+    def grab(self) -> tuple[np.ndarray, np.ndarray | None]:
+        ok, bgr = self.capture.read()
+        if not ok:
+            raise RuntimeError(f"DenseTact camera {self.name} stopped delivering frames (is it unplugged?).")
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return rgb, None if self.estimator is None else self.estimator.estimate(rgb)
+
+    def close(self) -> None:
+        self.capture.release()
+
+
+class DenseTactCamera(Camera):
+    """A DenseTact 2.0 sensor. ``source`` is injected by the gripper in simulation; else it opens V4L2."""
+
+    def __init__(self, config: DenseTactCameraConfig, source: FrameSource | None = None):
+        super().__init__(config)
+        self.config = config
+        self._injected_source = source
+        self.source: FrameSource | None = None
+        self.thread: Thread | None = None
+        self.stop_event: Event | None = None
+        self.frame_lock = Lock()
+        self.new_frame_event = Event()
+        self.latest_frame: np.ndarray | None = None
+        self.latest_wrench: np.ndarray | None = None
+        self.latest_timestamp: float | None = None
+        self.failure: BaseException | None = None
+
+    def __str__(self) -> str:
+        return f"DenseTactCamera({self.config.index_or_path})"
+
+    @property
+    def is_connected(self) -> bool:
+        return self.source is not None and self.thread is not None and self.thread.is_alive()
+
+    @staticmethod
+    def find_cameras() -> list[dict[str, Any]]:
+        from lerobot.cameras.opencv import OpenCVCamera
+
+        return OpenCVCamera.find_cameras()
+
+    def connect(self, warmup: bool = True) -> None:
+        if self.is_connected:
+            raise DeviceAlreadyConnectedError(f"{self} is already connected.")
+        self.source = self._injected_source or V4L2FrameSource(self.config)
+        self.failure = None
+        self.stop_event = Event()
+        self.thread = Thread(target=self._read_loop, name=f"{self}_read_loop", daemon=True)
+        self.thread.start()
+        try:
+            self.async_read(timeout_ms=max(5000.0, self.config.warmup_s * 1000))
+            if warmup and self._injected_source is None:
+                deadline = time.perf_counter() + self.config.warmup_s
+                while time.perf_counter() < deadline:
+                    self.async_read(timeout_ms=1000)
+        except BaseException:
+            self.disconnect()
+            raise
+        logger.info(f"{self} connected.")
+
+    def _read_loop(self) -> None:
+        assert self.stop_event is not None and self.source is not None
+        while not self.stop_event.is_set():
+            try:
+                frame, wrench = self.source.grab()
+            except Exception as e:  # surfaced to the reader, which names the camera
+                self.failure = e
+                self.new_frame_event.set()
+                return
+            if frame.shape != (self.config.height, self.config.width, 3):
+                self.failure = RuntimeError(
+                    f"{self} delivered a {frame.shape} frame, expected ({self.config.height}, {self.config.width}, 3)."
+                )
+                self.new_frame_event.set()
+                return
+            with self.frame_lock:
+                self.latest_frame, self.latest_wrench = frame, wrench
+                self.latest_timestamp = time.perf_counter()
+            self.new_frame_event.set()
+
+    def _check_alive(self) -> None:
+        if self.source is None:
+            raise DeviceNotConnectedError(f"{self} is not connected.")
+        if self.failure is not None:
+            raise RuntimeError(f"{self} failed: {self.failure}") from self.failure
+
+    def read(self) -> np.ndarray:
+        """The next frame captured after this call (blocking)."""
+        self._check_alive()
+        self.new_frame_event.clear()
+        return self.async_read(timeout_ms=10_000)
+
+    def async_read(self, timeout_ms: float = 200) -> np.ndarray:
+        """The newest frame not yet returned, waiting up to ``timeout_ms`` for one."""
+        return self.async_read_with_wrench(timeout_ms)[0]
+
+    def read_latest(self, max_age_ms: int = 500) -> np.ndarray:
+        """The newest frame, new or not, provided it is younger than ``max_age_ms``."""
+        self._check_alive()
+        with self.frame_lock:
+            frame, stamp = self.latest_frame, self.latest_timestamp
+        if frame is None or stamp is None:
+            raise RuntimeError(f"{self} has not captured a frame yet.")
+        if (age_ms := (time.perf_counter() - stamp) * 1000) > max_age_ms:
+            raise TimeoutError(f"{self}'s latest frame is {age_ms:.0f} ms old (limit {max_age_ms} ms).")
+        return frame
+
+    def async_read_with_wrench(self, timeout_ms: float = 200) -> tuple[np.ndarray, np.ndarray | None]:
+        """Like :meth:`async_read`, with the wrench measured on that same frame (None if uncalibrated)."""
+        self._check_alive()
+        if not self.new_frame_event.wait(timeout=timeout_ms / 1000):
+            raise TimeoutError(f"{self} gave no frame within {timeout_ms:.0f} ms.")
+        self._check_alive()
+        with self.frame_lock:
+            self.new_frame_event.clear()
+            return self.latest_frame, self.latest_wrench
+
+    def disconnect(self) -> None:
+        if self.source is None:
+            raise DeviceNotConnectedError(f"{self} is not connected.")
+        if self.stop_event is not None:
+            self.stop_event.set()
+        self.source.close()  # unblocks a read in progress
+        if self.thread is not None:
+            self.thread.join(timeout=2.0)
+        self.source, self.thread, self.stop_event = None, None, None
+        self.latest_frame = self.latest_wrench = self.latest_timestamp = None
+        self.new_frame_event.clear()
+        logger.info(f"{self} disconnected.")

@@ -1,0 +1,3 @@
+from .densetact_gripper import DenseTactGripper, DenseTactGripperConfig
+
+__all__ = ["DenseTactGripper", "DenseTactGripperConfig"]

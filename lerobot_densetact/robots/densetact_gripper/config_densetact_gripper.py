@@ -1,0 +1,74 @@
+from dataclasses import dataclass, field, fields
+
+from lerobot.cameras import CameraConfig
+from lerobot.robots.config import RobotConfig
+
+from lerobot_densetact.cameras.densetact import DenseTactCameraConfig
+
+SIM_PORT = "sim"
+
+
+@dataclass
+class DenseTactSimConfig:
+    """What the built-in simulator puts between the fingers (used only with ``--robot.port=sim``)."""
+
+    material: str = "cloth"
+    layers: int = 1
+    seed: int = 0
+    physics_hz: float = 1000.0
+    # Set by `densetact simulate`: simulated time then advances one frame per recorded frame instead of
+    # following the wall clock, which is what `lerobot-record` needs.
+    lockstep: bool = False
+
+
+@RobotConfig.register_subclass("densetact_gripper")
+@dataclass
+class DenseTactGripperConfig(RobotConfig):
+    # Serial port of the OpenRB-150 (`lerobot-find-port`), or "sim" for the built-in simulator.
+    port: str
+
+    # The two fingertips. `tactile_left` is the calibrated one: its images also give the wrench.
+    tactile_left: DenseTactCameraConfig = field(default_factory=lambda: DenseTactCameraConfig(index_or_path=0))
+    tactile_right: DenseTactCameraConfig = field(default_factory=lambda: DenseTactCameraConfig(index_or_path=2))
+    # Any other cameras, e.g. a scene camera for the policy that runs after the layer count.
+    cameras: dict[str, CameraConfig] = field(default_factory=dict)
+
+    # Force-limited closing: once the running mean of the calibrated sensor's normal force over the last
+    # `grasp_force_window` observations reaches the threshold (N), the proximal joints close no further.
+    # The paper used 1.4 N over 20 samples at 20 Hz; 10 samples at LeRobot's 10 Hz span the same second.
+    grasp_force_threshold: float = 1.4
+    grasp_force_window: int = 10
+    # The hold is released once that mean falls below this fraction of the threshold (contact lost).
+    grasp_release_fraction: float = 0.25
+
+    # The paper's motor settings: current-based position control, P 600 I 0 D 500, 350 mA.
+    position_p_gain: int = 600
+    position_i_gain: int = 0
+    position_d_gain: int = 500
+    current_limit_ma: int = 350
+
+    # Largest change of a goal position per action, in degrees (None: no limit).
+    max_relative_target: float | dict[str, float] | None = None
+    disable_torque_on_disconnect: bool = True
+
+    sim: DenseTactSimConfig = field(default_factory=DenseTactSimConfig)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.port != SIM_PORT and self.sim != DenseTactSimConfig():
+            changed = [f.name for f in fields(DenseTactSimConfig) if getattr(self.sim, f.name) != f.default]
+            raise ValueError(
+                f"--robot.sim.{changed[0]} only applies to the simulator, but --robot.port={self.port!r} is a "
+                f"real port. Use --robot.port={SIM_PORT} to simulate, or drop the --robot.sim.* options."
+            )
+        left, right = self.tactile_left, self.tactile_right
+        if (left.width, left.height) != (right.width, right.height):
+            raise ValueError(
+                f"Both DenseTact sensors must give the same image size (left {left.width}x{left.height}, "
+                f"right {right.width}x{right.height}): set --robot.tactile_right.width/height to match."
+            )
+        for name in ("tactile_left", "tactile_right"):
+            if name in self.cameras:
+                raise ValueError(f"'{name}' is the gripper's own sensor; give the extra camera another name.")
+        if self.grasp_force_window < 1 or self.grasp_force_threshold <= 0:
+            raise ValueError("grasp_force_window must be >= 1 and grasp_force_threshold > 0.")

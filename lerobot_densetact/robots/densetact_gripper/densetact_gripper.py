@@ -1,0 +1,265 @@
+"""The DenseTact gripper: two 2-joint fingers of XL330-M288 motors with a DenseTact 2.0 sensor as each tip.
+
+Positions are in degrees, with 0 at the joint's zero of the paper's kinematics (see :meth:`calibrate`).
+Closing is force-limited in the robot, not in the script that commands it: once the calibrated sensor feels
+``grasp_force_threshold`` the proximal joints close no further, whatever they are told, so where the grasp
+stops depends on the stack between the fingers and nothing else.
+"""
+
+import logging
+import math
+from collections import deque
+from functools import cached_property
+
+import numpy as np
+from lerobot.cameras import make_cameras_from_configs
+from lerobot.lerobot_types import RobotAction, RobotObservation
+from lerobot.motors import Motor, MotorCalibration, MotorNormMode
+from lerobot.motors.dynamixel import DynamixelMotorsBus, OperatingMode
+from lerobot.robots.robot import Robot
+from lerobot.robots.utils import ensure_safe_goal_position
+from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
+
+from lerobot_densetact.cameras.densetact import DenseTactCamera
+from lerobot_densetact.constants import (
+    CURRENT_FEATURES,
+    JOINTS,
+    MOTOR_IDS,
+    POSITION_FEATURES,
+    TACTILE_LEFT,
+    TACTILE_RIGHT,
+    WRENCH_FEATURES,
+)
+
+from .config_densetact_gripper import SIM_PORT, DenseTactGripperConfig
+
+logger = logging.getLogger(__name__)
+
+# The paper's open pose (rad), which is also the pose calibration asks for: the fingers are easy to put
+# there by hand (each finger against its open stop), and it fixes the joint zeros of the kinematics.
+OPEN_POSE_RAD = {"left_proximal": -0.9, "left_distal": 1.8, "right_proximal": 0.9, "right_distal": -1.8}
+# Which way each proximal joint turns to close (the paper closes from -0.9 toward -0.35 and 0.9 to 0.35).
+CLOSING_SIGN = {"left_proximal": 1.0, "right_proximal": -1.0}
+TICKS_PER_TURN = 4096
+
+
+class DenseTactGripper(Robot):
+    config_class = DenseTactGripperConfig
+    name = "densetact_gripper"
+
+    def __init__(self, config: DenseTactGripperConfig):
+        super().__init__(config)
+        self.config = config
+        self.sim = None
+        port = config.port
+        sources = {TACTILE_LEFT: None, TACTILE_RIGHT: None}
+        if config.port == SIM_PORT:
+            from lerobot_densetact.sim.session import SimSession
+
+            self.sim = SimSession(
+                config.sim.material,
+                config.sim.layers,
+                config.sim.seed,
+                width=config.tactile_left.width,
+                height=config.tactile_left.height,
+                physics_hz=config.sim.physics_hz,
+                lockstep=config.sim.lockstep,
+            )
+            port = self.sim.port
+            sources = {
+                TACTILE_LEFT: self.sim.frame_source("left", config.tactile_left.fps, with_wrench=True),
+                TACTILE_RIGHT: self.sim.frame_source("right", config.tactile_right.fps, with_wrench=False),
+            }
+        self.bus = DynamixelMotorsBus(
+            port=port,
+            motors={joint: Motor(MOTOR_IDS[joint], "xl330-m288", MotorNormMode.DEGREES) for joint in JOINTS},
+            calibration=self.calibration,
+        )
+        self.tactile = {
+            TACTILE_LEFT: DenseTactCamera(config.tactile_left, sources[TACTILE_LEFT]),
+            TACTILE_RIGHT: DenseTactCamera(config.tactile_right, sources[TACTILE_RIGHT]),
+        }
+        self.cameras = make_cameras_from_configs(config.cameras)
+        self._normal_forces: deque[float] = deque(maxlen=config.grasp_force_window)
+        self._last_goal: dict[str, float] = {}
+        self.grasp_hold: dict[str, float] | None = None  # proximal goals frozen at the force threshold
+
+    @cached_property
+    def observation_features(self) -> dict[str, type | tuple]:
+        floats = dict.fromkeys(POSITION_FEATURES + CURRENT_FEATURES + WRENCH_FEATURES, float)
+        images = {
+            name: (cam.height, cam.width, 3)
+            for name, cam in [(TACTILE_LEFT, self.config.tactile_left), (TACTILE_RIGHT, self.config.tactile_right)]
+            + list(self.config.cameras.items())
+        }
+        return {**floats, **images}
+
+    @cached_property
+    def action_features(self) -> dict[str, type]:
+        return dict.fromkeys(POSITION_FEATURES, float)
+
+    @property
+    def is_connected(self) -> bool:
+        cams = list(self.tactile.values()) + list(self.cameras.values())
+        return self.bus.is_connected and all(cam.is_connected for cam in cams)
+
+    @check_if_already_connected
+    def connect(self, calibrate: bool = True) -> None:
+        self._connect_bus()
+        if not self.is_calibrated and calibrate:
+            if self.calibration:
+                logger.info(f"Writing the calibration in {self.calibration_fpath} to the motors.")
+                self.bus.write_calibration(self.calibration)
+            else:
+                logger.warning(
+                    f"No calibration for {self} in {self.calibration_fpath}: using the assembly calibration "
+                    "(motor horns mounted at tick 2048 = joint zero). Run `lerobot-calibrate "
+                    "--robot.type=densetact_gripper` to measure it."
+                )
+                self._write_assembly_calibration()
+        for cam in [*self.tactile.values(), *self.cameras.values()]:
+            cam.connect()
+        self.configure()
+        logger.info(f"{self} connected.")
+
+    def _connect_bus(self) -> None:
+        try:
+            self.bus.connect()
+        except ConnectionError as e:
+            from serial.tools import list_ports
+
+            ports = [p.device for p in list_ports.comports()] or ["none found"]
+            raise ConnectionError(
+                f"Could not open the gripper's serial port {self.config.port!r}. Ports on this machine: "
+                f"{', '.join(ports)}. Pass the OpenRB-150's port with --robot.port=... (`lerobot-find-port` "
+                f"finds it), or --robot.port={SIM_PORT} for the simulator."
+            ) from e
+        except RuntimeError as e:
+            missing = [j for j in JOINTS if f"  - {MOTOR_IDS[j]} " in str(e)]
+            named = ", ".join(f"{j} (ID {MOTOR_IDS[j]})" for j in missing) or "see below"
+            raise ConnectionError(
+                f"Motor(s) not answering on {self.config.port!r}: {named}. Check the cable to that motor and "
+                f"its ID and baud rate (`lerobot-setup-motors --robot.type=densetact_gripper`).\n{e}"
+            ) from e
+
+    @property
+    def is_calibrated(self) -> bool:
+        return self.bus.is_calibrated
+
+    def _write_assembly_calibration(self) -> None:
+        self.calibration = {
+            joint: MotorCalibration(
+                id=MOTOR_IDS[joint], drive_mode=0, homing_offset=0, range_min=0, range_max=TICKS_PER_TURN - 1
+            )
+            for joint in JOINTS
+        }
+        with self.bus.torque_disabled():
+            self.bus.write_calibration(self.calibration)
+        self._save_calibration()
+
+    def calibrate(self) -> None:
+        """Set the joint zeros by putting the fingers in the paper's open pose.
+
+        Unlike arms, whose ranges are recorded by moving them, the gripper's joint angles must match the
+        paper's kinematics (the open pose and the closing target are given in radians), so one known pose
+        is enough: each homing offset makes the present reading equal that pose.
+        """
+        self.bus.disable_torque()
+        for joint in JOINTS:
+            self.bus.write("Homing_Offset", joint, 0)
+        pose = ", ".join(f"{j} {math.degrees(a):+.1f} deg" for j, a in OPEN_POSE_RAD.items())
+        input(f"Open both fingers against their open stops ({pose}) and press ENTER...")
+        raw = self.bus.sync_read("Present_Position", normalize=False)
+        self.calibration = {}
+        for joint in JOINTS:
+            target = TICKS_PER_TURN // 2 + round(OPEN_POSE_RAD[joint] * TICKS_PER_TURN / (2 * math.pi))
+            self.calibration[joint] = MotorCalibration(
+                id=MOTOR_IDS[joint],
+                drive_mode=0,
+                homing_offset=int(target - raw[joint]),
+                range_min=0,
+                range_max=TICKS_PER_TURN - 1,
+            )
+        self.bus.write_calibration(self.calibration)
+        self._save_calibration()
+        print(f"Calibration saved to {self.calibration_fpath}")
+
+    def configure(self) -> None:
+        with self.bus.torque_disabled():
+            self.bus.configure_motors()
+            for joint in JOINTS:
+                self.bus.write("Operating_Mode", joint, OperatingMode.CURRENT_POSITION.value)
+                self.bus.write("Current_Limit", joint, self.config.current_limit_ma)
+                self.bus.write("Position_P_Gain", joint, self.config.position_p_gain)
+                self.bus.write("Position_I_Gain", joint, self.config.position_i_gain)
+                self.bus.write("Position_D_Gain", joint, self.config.position_d_gain)
+        self._normal_forces.clear()
+        self.grasp_hold = None
+        self._last_goal = self.bus.sync_read("Present_Position")
+
+    def setup_motors(self) -> None:
+        for joint in reversed(JOINTS):
+            input(f"Connect the controller board to the '{joint}' motor only and press enter.")
+            self.bus.setup_motor(joint)
+            print(f"'{joint}' motor id set to {self.bus.motors[joint].id}")
+
+    @check_if_not_connected
+    def get_observation(self) -> RobotObservation:
+        obs: RobotObservation = {}
+        positions = self.bus.sync_read("Present_Position")
+        currents = self.bus.sync_read("Present_Current", normalize=False)
+        obs.update({f"{j}.pos": float(positions[j]) for j in JOINTS})
+        obs.update({f"{j}.current": float(currents[j]) for j in JOINTS})
+        left, wrench = self.tactile[TACTILE_LEFT].async_read_with_wrench(timeout_ms=1000)
+        if wrench is None:
+            raise RuntimeError(
+                f"{TACTILE_LEFT} gives no wrench: set --robot.tactile_left.wrench_checkpoint to your sensor's "
+                "image-to-wrench checkpoint (the gripper needs the normal force to close safely)."
+            )
+        obs.update({name: float(v) for name, v in zip(WRENCH_FEATURES, wrench, strict=True)})
+        obs[TACTILE_LEFT] = left
+        obs[TACTILE_RIGHT] = self.tactile[TACTILE_RIGHT].async_read(timeout_ms=1000)
+        for name, cam in self.cameras.items():
+            obs[name] = cam.read_latest()
+        self._update_grasp_hold(float(wrench[0]))
+        return obs
+
+    def _update_grasp_hold(self, normal_force: float) -> None:
+        self._normal_forces.append(normal_force)
+        mean = float(np.mean(self._normal_forces))
+        if self.grasp_hold is None and len(self._normal_forces) == self._normal_forces.maxlen:
+            if mean >= self.config.grasp_force_threshold:
+                self.grasp_hold = {j: self._last_goal[j] for j in CLOSING_SIGN}
+                logger.info(f"Grasp force {mean:.2f} N reached: proximal joints held at {self.grasp_hold}.")
+        elif self.grasp_hold is not None and mean < self.config.grasp_release_fraction * self.config.grasp_force_threshold:
+            self.grasp_hold = None
+
+    @check_if_not_connected
+    def send_action(self, action: RobotAction) -> RobotAction:
+        unknown = [k for k in action if k not in self.action_features]
+        if unknown:
+            raise ValueError(f"Unknown action keys {unknown}; the gripper takes {list(self.action_features)}.")
+        goal = {key.removesuffix(".pos"): float(val) for key, val in action.items()}
+        if self.grasp_hold is not None:
+            for joint, held in self.grasp_hold.items():
+                if joint in goal and (goal[joint] - held) * CLOSING_SIGN[joint] > 0:
+                    goal[joint] = held
+        if self.config.max_relative_target is not None:
+            present = self.bus.sync_read("Present_Position")
+            goal = ensure_safe_goal_position(
+                {j: (g, present[j]) for j, g in goal.items()}, self.config.max_relative_target
+            )
+        self.bus.sync_write("Goal_Position", goal)
+        self._last_goal.update(goal)
+        return {f"{joint}.pos": val for joint, val in goal.items()}
+
+    @check_if_not_connected
+    def disconnect(self) -> None:
+        try:
+            self.bus.disconnect(self.config.disable_torque_on_disconnect)
+            for cam in [*self.tactile.values(), *self.cameras.values()]:
+                cam.disconnect()
+        finally:
+            if self.sim is not None:
+                self.sim.close()
+        logger.info(f"{self} disconnected.")

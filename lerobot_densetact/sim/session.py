@@ -1,0 +1,136 @@
+"""One simulated gripper as the drivers see it: a serial port, two frame sources and a clock.
+
+The world follows a clock. With the wall clock it runs in real time, as hardware does, whoever looks at it
+(``lerobot-record``); in lockstep it stands still until :meth:`SimSession.advance` is called, so that a
+recorder can make simulated time advance exactly one frame per frame, faster than real time and
+reproducibly. Every access (a bus packet, a frame) first brings the world up to the clock, under one lock,
+so that the order in which threads look at the world cannot change what they see.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from .virtual_dynamixel import VirtualDynamixelBus
+from .world import World
+
+# The baud-rate register value that `lerobot-setup-motors` leaves on the motors (1 Mbps, LeRobot's default).
+ASSEMBLED_BAUD_REGISTER = 3
+_EPS = 1e-9
+_COPIED_SETTINGS = (
+    "torque_enabled",
+    "operating_mode",
+    "position_p_gain",
+    "position_i_gain",
+    "position_d_gain",
+    "current_limit",
+    "goal_current",
+)
+
+
+class SimSession:
+    def __init__(
+        self,
+        material: str,
+        layers: int,
+        seed: int,
+        width: int,
+        height: int,
+        physics_hz: float = 1000.0,
+        lockstep: bool = False,
+    ):
+        self.lockstep = lockstep
+        self.width, self.height, self.physics_hz = width, height, physics_hz
+        self.lock = threading.RLock()
+        self.ticked = threading.Condition(self.lock)
+        self._wall_t0 = time.perf_counter()
+        self._lockstep_time = 0.0
+        self._world_t0 = 0.0
+        self._closed = False
+        self.world = World(material, layers, seed, width=width, height=height, physics_hz=physics_hz)
+        self.bus = VirtualDynamixelBus(self.world.motors, before_access=self.sync, lock=self.lock)
+        for device in self.bus.devices:
+            device.memory[8] = ASSEMBLED_BAUD_REGISTER
+
+    @property
+    def port(self) -> str:
+        return self.bus.port
+
+    def now(self) -> float:
+        """Seconds on the session's clock."""
+        return self._lockstep_time if self.lockstep else time.perf_counter() - self._wall_t0
+
+    def sync(self) -> None:
+        """Step the world up to the clock."""
+        with self.lock:
+            lag = self.now() - self._world_t0 - self.world.time_s
+            if lag > _EPS:
+                self.world.step(lag)
+
+    def advance(self, dt_s: float) -> None:
+        """Lockstep only: move the clock ``dt_s`` on and wake whoever waits for a frame."""
+        if not self.lockstep:
+            raise RuntimeError("advance() drives a lockstep session; this one follows the wall clock.")
+        with self.ticked:
+            self._lockstep_time += dt_s
+            self.ticked.notify_all()
+
+    def new_trial(self, material: str, layers: int, seed: int) -> None:
+        """Put a fresh stack in the gripper (a new trial), keeping the motors' configuration, as a person
+        re-placing the cloth between episodes would."""
+        with self.lock:
+            old = self.world
+            self.world = World(
+                material, layers, seed, width=self.width, height=self.height, physics_hz=self.physics_hz
+            )
+            self._world_t0 = self.now()
+            for device, before, after in zip(self.bus.devices, old.motors, self.world.motors, strict=True):
+                for name in _COPIED_SETTINGS:
+                    setattr(after, name, getattr(before, name))
+                after.goal_position = int(after.present_position)
+                device.motor = after
+
+    def frame_source(self, side: str, fps: float, with_wrench: bool) -> SimFrameSource:
+        return SimFrameSource(self, side, fps, with_wrench)
+
+    def close(self) -> None:
+        with self.ticked:
+            self._closed = True
+            self.ticked.notify_all()
+        self.bus.close()
+
+
+class SimFrameSource:
+    """Frames of one simulated fingertip at ``fps``, on the session's clock (a camera's frame timing)."""
+
+    def __init__(self, session: SimSession, side: str, fps: float, with_wrench: bool):
+        self.session, self.side, self.period, self.with_wrench = session, side, 1.0 / fps, with_wrench
+        self.next_t = session.now()
+        self.closed = False
+
+    def grab(self) -> tuple[np.ndarray, np.ndarray | None]:
+        s = self.session
+        with s.ticked:
+            while not (s._closed or self.closed) and s.now() < self.next_t - _EPS:
+                if s.lockstep:
+                    s.ticked.wait(timeout=0.5)
+                else:
+                    s.ticked.wait(timeout=self.next_t - s.now())
+            if s._closed or self.closed:
+                raise ConnectionError("the simulated gripper was disconnected")
+            s.sync()
+            frame = s.world.render(self.side)
+            wrench = s.world.wrench(self.side).astype(np.float32) if self.with_wrench else None
+            now = s.now()
+        self.next_t += self.period
+        if not s.lockstep and self.next_t < now:
+            self.next_t = now  # a camera that cannot keep up skips frames rather than queueing them
+        return frame, wrench
+
+    def close(self) -> None:
+        with self.session.ticked:
+            self.closed = True
+            self.session.ticked.notify_all()

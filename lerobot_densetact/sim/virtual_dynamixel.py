@@ -1,0 +1,381 @@
+"""A Dynamixel Protocol 2.0 bus made of simulated XL330-M288 motors, served on a pseudo-terminal.
+
+The point is that the robot's real driver stack (LeRobot's ``DynamixelMotorsBus``, ROBOTIS' SDK and
+pyserial) runs unchanged against the simulator: it opens ``/dev/pts/N`` like any USB serial adapter and
+exchanges real instruction and status packets, byte stuffing and CRCs included. The motors' state lives in
+:class:`~lerobot_densetact.sim.world.SimMotor` objects of the simulated world; this module only maps
+control-table addresses onto them.
+
+Like a real bus, a motor answers only at its own baud rate, silently ignores packets with a bad CRC, and
+rejects writes to EEPROM while its torque is on.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import termios
+import threading
+import tty
+from collections.abc import Callable, Sequence
+from typing import Any
+
+# Instructions and status errors of Protocol 2.0 (ROBOTIS e-Manual, "Protocol 2.0").
+PING, READ, WRITE, REBOOT, SYNC_READ, SYNC_WRITE, BULK_READ, BULK_WRITE = (
+    0x01,
+    0x02,
+    0x03,
+    0x08,
+    0x82,
+    0x83,
+    0x92,
+    0x93,
+)
+STATUS = 0x55
+BROADCAST_ID = 0xFE
+ERR_INSTRUCTION, ERR_CRC, ERR_DATA_RANGE, ERR_DATA_LENGTH, ERR_DATA_LIMIT, ERR_ACCESS = 2, 3, 4, 5, 6, 7
+HEADER = b"\xff\xff\xfd\x00"
+
+XL330_M288_MODEL_NUMBER = 1200
+XL330_FIRMWARE = 46
+EEPROM_END = 64  # addresses below this are EEPROM: writable only with torque off
+BAUD_RATES = {0: 9_600, 1: 57_600, 2: 115_200, 3: 1_000_000, 4: 2_000_000, 5: 3_000_000, 6: 4_000_000}
+
+# name: (address, size, signed, factory value). From the XL330-M288 e-Manual control table.
+REGISTERS: dict[str, tuple[int, int, bool, int]] = {
+    "Model_Number": (0, 2, False, XL330_M288_MODEL_NUMBER),
+    "Firmware_Version": (6, 1, False, XL330_FIRMWARE),
+    "ID": (7, 1, False, 1),
+    "Baud_Rate": (8, 1, False, 1),
+    "Return_Delay_Time": (9, 1, False, 250),
+    "Drive_Mode": (10, 1, False, 0),
+    "Operating_Mode": (11, 1, False, 3),
+    "Homing_Offset": (20, 4, True, 0),
+    "Moving_Threshold": (24, 4, False, 10),
+    "Temperature_Limit": (31, 1, False, 70),
+    "Max_Voltage_Limit": (32, 2, False, 70),
+    "Min_Voltage_Limit": (34, 2, False, 35),
+    "PWM_Limit": (36, 2, False, 885),
+    "Current_Limit": (38, 2, False, 1750),
+    "Velocity_Limit": (44, 4, False, 445),
+    "Max_Position_Limit": (48, 4, False, 4095),
+    "Min_Position_Limit": (52, 4, False, 0),
+    "Shutdown": (63, 1, False, 52),
+    "Torque_Enable": (64, 1, False, 0),
+    "LED": (65, 1, False, 0),
+    "Status_Return_Level": (68, 1, False, 2),
+    "Hardware_Error_Status": (70, 1, False, 0),
+    "Velocity_I_Gain": (76, 2, False, 1600),
+    "Velocity_P_Gain": (78, 2, False, 180),
+    "Position_D_Gain": (80, 2, False, 0),
+    "Position_I_Gain": (82, 2, False, 0),
+    "Position_P_Gain": (84, 2, False, 400),
+    "Goal_Current": (102, 2, True, 1750),
+    "Goal_Velocity": (104, 4, True, 0),
+    "Profile_Acceleration": (108, 4, False, 0),
+    "Profile_Velocity": (112, 4, False, 0),
+    "Goal_Position": (116, 4, True, 2048),
+    "Moving": (122, 1, False, 0),
+    "Present_PWM": (124, 2, True, 0),
+    "Present_Current": (126, 2, True, 0),
+    "Present_Velocity": (128, 4, True, 0),
+    "Present_Position": (132, 4, True, 0),
+    "Present_Input_Voltage": (144, 2, False, 50),
+    "Present_Temperature": (146, 1, False, 30),
+}
+TABLE_SIZE = 147
+_BY_ADDRESS = {addr: name for name, (addr, *_rest) in REGISTERS.items()}
+
+# Registers whose value is the simulated motor's, not the table's. Positions go through the homing offset
+# and drive mode exactly as the firmware applies them: Present = sign * actual + offset.
+_MOTOR_FIELDS = {
+    "Operating_Mode": "operating_mode",
+    "Torque_Enable": "torque_enabled",
+    "Position_P_Gain": "position_p_gain",
+    "Position_I_Gain": "position_i_gain",
+    "Position_D_Gain": "position_d_gain",
+    "Current_Limit": "current_limit",
+    "Goal_Current": "goal_current",
+    "Present_Current": "present_current",
+    "Present_Velocity": "present_velocity",
+}
+
+
+def _crc_table() -> list[int]:
+    table = []
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x8005) if crc & 0x8000 else (crc << 1)
+        table.append(crc & 0xFFFF)
+    return table
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16 with polynomial 0x8005, as Protocol 2.0 specifies."""
+    crc = 0
+    for byte in data:
+        crc = ((crc << 8) ^ _CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]) & 0xFFFF
+    return crc
+
+
+def stuff(body: bytes) -> bytes:
+    """Insert 0xFD after every FF FF FD inside a packet body, so that it cannot pass for a header."""
+    return body.replace(b"\xff\xff\xfd", b"\xff\xff\xfd\xfd")
+
+
+def unstuff(body: bytes) -> bytes:
+    return body.replace(b"\xff\xff\xfd\xfd", b"\xff\xff\xfd")
+
+
+def status_packet(motor_id: int, error: int, params: bytes = b"") -> bytes:
+    body = stuff(bytes([STATUS, error]) + params)
+    packet = HEADER + bytes([motor_id]) + (len(body) + 2).to_bytes(2, "little") + body
+    return packet + crc16(packet).to_bytes(2, "little")
+
+
+def instruction_packet(motor_id: int, instruction: int, params: bytes = b"") -> bytes:
+    """Build an instruction packet (the tests use it to talk to the bus without the SDK)."""
+    body = stuff(bytes([instruction]) + params)
+    packet = HEADER + bytes([motor_id]) + (len(body) + 2).to_bytes(2, "little") + body
+    return packet + crc16(packet).to_bytes(2, "little")
+
+
+class VirtualXL330:
+    """The control table of one XL330-M288, backed by a simulated motor for its live registers.
+
+    ``motor`` is any object with the attributes of :class:`~lerobot_densetact.sim.world.SimMotor`.
+    """
+
+    def __init__(self, motor: Any, motor_id: int):
+        self.motor = motor
+        self.memory = bytearray(TABLE_SIZE)
+        for name, (addr, size, signed, value) in REGISTERS.items():
+            self.memory[addr : addr + size] = value.to_bytes(size, "little", signed=signed)
+        self._store("ID", motor_id)
+        self.motor.goal_position = int(self.motor.present_position)
+
+    @property
+    def id(self) -> int:
+        return self.memory[REGISTERS["ID"][0]]
+
+    @property
+    def baudrate(self) -> int:
+        return BAUD_RATES.get(self.memory[REGISTERS["Baud_Rate"][0]], 0)
+
+    def _stored(self, name: str) -> int:
+        addr, size, signed, _ = REGISTERS[name]
+        return int.from_bytes(self.memory[addr : addr + size], "little", signed=signed)
+
+    def _store(self, name: str, value: int) -> None:
+        addr, size, signed, _ = REGISTERS[name]
+        self.memory[addr : addr + size] = int(value).to_bytes(size, "little", signed=signed)
+
+    def _sign(self) -> int:
+        return -1 if self._stored("Drive_Mode") & 1 else 1
+
+    def _refresh(self) -> None:
+        """Copy the simulated motor's live values into the table before a read."""
+        offset, sign, m = self._stored("Homing_Offset"), self._sign(), self.motor
+        self._store("Present_Position", sign * int(m.present_position) + offset)
+        self._store("Goal_Position", sign * int(m.goal_position) + offset)
+        self._store("Present_Velocity", sign * int(m.present_velocity))
+        self._store("Present_Current", sign * int(m.present_current))
+        for name, attr in _MOTOR_FIELDS.items():
+            if name not in ("Present_Velocity", "Present_Current"):
+                self._store(name, int(getattr(m, attr)))
+        self._store("Moving", int(abs(int(m.present_velocity)) > self._stored("Moving_Threshold")))
+
+    def read(self, addr: int, length: int) -> tuple[int, bytes]:
+        if addr < 0 or length < 0 or addr + length > TABLE_SIZE:
+            return ERR_DATA_RANGE, b""
+        self._refresh()
+        return 0, bytes(self.memory[addr : addr + length])
+
+    def write(self, addr: int, data: bytes) -> int:
+        """Write ``data`` at ``addr``; return a status error code (0 on success)."""
+        if addr < 0 or addr + len(data) > TABLE_SIZE:
+            return ERR_DATA_RANGE
+        if addr < EEPROM_END and self.motor.torque_enabled:
+            return ERR_ACCESS
+        staged = bytearray(self.memory)
+        staged[addr : addr + len(data)] = data
+        touched = [
+            name
+            for name, (r_addr, r_size, _, _) in REGISTERS.items()
+            if r_addr < addr + len(data) and addr < r_addr + r_size
+        ]
+        for name in touched:
+            r_addr, r_size, signed, _ = REGISTERS[name]
+            value = int.from_bytes(staged[r_addr : r_addr + r_size], "little", signed=signed)
+            error = self._check(name, value)
+            if error:
+                return error
+        self.memory = staged
+        for name in touched:
+            self._apply(name, self._stored(name))
+        return 0
+
+    def _check(self, name: str, value: int) -> int:
+        if name in ("Model_Number", "Firmware_Version") or name.startswith("Present_") or name == "Moving":
+            return ERR_ACCESS
+        if name == "ID" and not 0 <= value <= 252:
+            return ERR_DATA_LIMIT
+        if name == "Baud_Rate" and value not in BAUD_RATES:
+            return ERR_DATA_LIMIT
+        if name == "Operating_Mode" and value not in (0, 1, 3, 4, 5, 16):
+            return ERR_DATA_LIMIT
+        if name == "Goal_Position" and self._stored("Operating_Mode") in (3, 5):
+            low, high = self._stored("Min_Position_Limit"), self._stored("Max_Position_Limit")
+            if self._stored("Operating_Mode") == 3 and not low <= value <= high:
+                return ERR_DATA_LIMIT
+        if name == "Current_Limit" and not 0 <= value <= 1750:
+            return ERR_DATA_LIMIT
+        return 0
+
+    def _apply(self, name: str, value: int) -> None:
+        m = self.motor
+        if name == "Goal_Position":
+            m.goal_position = self._sign() * (value - self._stored("Homing_Offset"))
+        elif name == "Torque_Enable":
+            if value and not m.torque_enabled:
+                # Like the firmware: enabling torque holds the present position until a new goal arrives.
+                m.goal_position = int(m.present_position)
+            m.torque_enabled = bool(value)
+        elif name in _MOTOR_FIELDS and not name.startswith("Present_"):
+            setattr(m, _MOTOR_FIELDS[name], value)
+
+
+class VirtualDynamixelBus:
+    """Serves Protocol 2.0 on the master side of a pseudo-terminal; the slave side is :attr:`port`.
+
+    ``before_access`` is called (under the bus lock) before every packet is answered, so that the caller can
+    bring the simulated world up to date with its clock; ``lock`` is shared with whoever else touches the
+    motors (the frame source, the lockstep clock).
+    """
+
+    def __init__(
+        self,
+        motors: Sequence[Any],
+        ids: Sequence[int] | None = None,
+        before_access: Callable[[], None] | None = None,
+        lock: threading.RLock | None = None,
+    ):
+        ids = list(ids) if ids is not None else list(range(1, len(motors) + 1))
+        self.devices = [VirtualXL330(m, i) for m, i in zip(motors, ids, strict=True)]
+        self.before_access = before_access or (lambda: None)
+        self.lock = lock or threading.RLock()
+        self.packets_served = 0
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._master)
+        self.port = os.ttyname(self._slave)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="virtual-dynamixel", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def _host_baudrate(self) -> int:
+        """The baud rate the driver configured on its side of the line (pyserial sets it with termios)."""
+        speed = termios.tcgetattr(self._slave)[4]
+        for name in dir(termios):
+            if name.startswith("B") and name[1:].isdigit() and getattr(termios, name) == speed:
+                return int(name[1:])
+        return 0
+
+    def _serve(self) -> None:
+        buffer = b""
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self._master], [], [], 0.05)
+            if not ready:
+                continue
+            try:
+                buffer += os.read(self._master, 4096)
+            except OSError:
+                return
+            buffer = self._consume(buffer)
+
+    def _consume(self, buffer: bytes) -> bytes:
+        """Answer every complete packet in ``buffer``; return what is left (an incomplete packet)."""
+        while True:
+            start = buffer.find(HEADER)
+            if start < 0:
+                return buffer[-3:]
+            buffer = buffer[start:]
+            if len(buffer) < 7:
+                return buffer
+            length = int.from_bytes(buffer[5:7], "little")
+            if len(buffer) < 7 + length:
+                return buffer
+            packet, buffer = buffer[: 7 + length], buffer[7 + length :]
+            if crc16(packet[:-2]) != int.from_bytes(packet[-2:], "little"):
+                continue  # a motor ignores a corrupted packet
+            reply = self._answer(packet[4], unstuff(packet[7:-2]))
+            if reply:
+                os.write(self._master, reply)
+
+    def _listening(self, motor_id: int | None = None) -> list[VirtualXL330]:
+        baud = self._host_baudrate()
+        return [d for d in self.devices if d.baudrate == baud and (motor_id is None or d.id == motor_id)]
+
+    def _answer(self, motor_id: int, body: bytes) -> bytes:
+        instruction, params = body[0], body[1:]
+        with self.lock:
+            self.before_access()
+            self.packets_served += 1
+            if motor_id == BROADCAST_ID:
+                return self._answer_broadcast(instruction, params)
+            targets = self._listening(motor_id)
+            if not targets:
+                return b""
+            device = targets[0]
+            if instruction == PING:
+                return status_packet(device.id, 0, XL330_M288_MODEL_NUMBER.to_bytes(2, "little") + b"\x2e")
+            if instruction == READ and len(params) == 4:
+                addr, length = int.from_bytes(params[:2], "little"), int.from_bytes(params[2:], "little")
+                error, data = device.read(addr, length)
+                return status_packet(device.id, error, data)
+            if instruction == WRITE and len(params) >= 2:
+                error = device.write(int.from_bytes(params[:2], "little"), params[2:])
+                return status_packet(device.id, error)
+            if instruction == REBOOT:
+                return status_packet(device.id, 0)
+            return status_packet(device.id, ERR_INSTRUCTION)
+
+    def _answer_broadcast(self, instruction: int, params: bytes) -> bytes:
+        devices = sorted(self._listening(), key=lambda d: d.id)
+        if instruction == PING:
+            pong = XL330_M288_MODEL_NUMBER.to_bytes(2, "little") + bytes([XL330_FIRMWARE])
+            return b"".join(status_packet(d.id, 0, pong) for d in devices)
+        if instruction == SYNC_READ and len(params) >= 4:
+            addr, length = int.from_bytes(params[:2], "little"), int.from_bytes(params[2:4], "little")
+            by_id = {d.id: d for d in devices}
+            replies = []
+            for motor_id in params[4:]:
+                if motor_id in by_id:
+                    error, data = by_id[motor_id].read(addr, length)
+                    replies.append(status_packet(motor_id, error, data))
+            return b"".join(replies)
+        if instruction == SYNC_WRITE and len(params) >= 4:
+            addr, length = int.from_bytes(params[:2], "little"), int.from_bytes(params[2:4], "little")
+            by_id = {d.id: d for d in devices}
+            for offset in range(4, len(params) - length, length + 1):
+                motor_id = params[offset]
+                if motor_id in by_id:
+                    by_id[motor_id].write(addr, params[offset + 1 : offset + 1 + length])
+            return b""
+        if instruction == WRITE and len(params) >= 2:
+            for d in devices:
+                d.write(int.from_bytes(params[:2], "little"), params[2:])
+            return b""
+        return b""

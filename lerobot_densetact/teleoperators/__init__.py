@@ -1,0 +1,3 @@
+from .rubbing import DenseTactRub, DenseTactRubConfig
+
+__all__ = ["DenseTactRub", "DenseTactRubConfig"]

@@ -1,0 +1,127 @@
+"""The scripted grasp-and-rub trial, as a LeRobot teleoperator so that stock `lerobot-record` can run it.
+
+`lerobot-record` has no per-episode hook and gives a teleoperator no observation, yet every recorded
+episode must hold one whole trial from its first frame. The one exact signal of an episode start is the
+recording loop itself: each episode is one call of ``lerobot.scripts.lerobot_record.record_loop`` with a
+dataset, each reset period one call without. :func:`_record_loop_phase` reads which call is asking (its
+frame, one level up) and the trial restarts when a new recording call begins. That holds across a
+multi-episode session, a re-recorded episode (the re-record starts a fresh recording call) and an episode
+ended early. During a reset period the gripper opens and stays open. Anywhere else (`lerobot-teleoperate`,
+`densetact simulate`) the trial runs from the first action, or from :meth:`DenseTactRub.start_trial`.
+"""
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from lerobot.teleoperators.teleoperator import Teleoperator
+
+from lerobot_densetact.constants import JOINTS, POSITION_FEATURES
+
+from .config_rubbing import DenseTactRubConfig
+
+DISTAL = [JOINTS.index("left_distal"), JOINTS.index("right_distal")]
+PROXIMAL = [JOINTS.index("left_proximal"), JOINTS.index("right_proximal")]
+
+
+def trial_pose(config: DenseTactRubConfig, t: float) -> np.ndarray:
+    """Commanded joint angles (rad, bus order) ``t`` seconds into a trial."""
+    open_pose, close_pose = np.asarray(config.open_pose), np.asarray(config.close_pose)
+    if t < config.settle_s:
+        return open_pose.copy()
+    t -= config.settle_s
+    if t < config.close_s:
+        step = min(int(t / config.close_step_s) + 1, config.close_steps)
+        pose = open_pose.copy()
+        pose[PROXIMAL] += (close_pose[PROXIMAL] - open_pose[PROXIMAL]) * step / config.close_steps
+        return pose
+    t -= config.close_s
+    if t < config.rub_s:
+        pose = close_pose.copy()
+        pose[DISTAL] += config.rub_amplitude * math.sin(2 * math.pi * t / config.rub_period_s)
+        return pose
+    t -= config.rub_s
+    if t < config.release_s:
+        return close_pose + (open_pose - close_pose) * (t / config.release_s)
+    return open_pose.copy()
+
+
+def _record_loop_phase() -> tuple[Any, bool] | None:
+    """(an identity of the calling `record_loop` call, whether it records) or None outside one."""
+    frame = sys._getframe(2)  # 0: here, 1: get_action, 2: its caller
+    if frame.f_code.co_name == "record_loop" and "start_episode_t" in frame.f_locals:
+        return (id(frame), frame.f_locals["start_episode_t"]), frame.f_locals.get("dataset") is not None
+    return None
+
+
+class DenseTactRub(Teleoperator):
+    config_class = DenseTactRubConfig
+    name = "densetact_rub"
+
+    def __init__(self, config: DenseTactRubConfig):
+        super().__init__(config)
+        self.config = config
+        # `densetact simulate` replaces this with the simulator's clock.
+        self.clock: Callable[[], float] = time.perf_counter
+        self._connected = False
+        self._t0: float | None = None
+        self._holding_open = False
+        self._loop: Any = None
+
+    @property
+    def action_features(self) -> dict[str, type]:
+        return dict.fromkeys(POSITION_FEATURES, float)
+
+    @property
+    def feedback_features(self) -> dict[str, type]:
+        return {}
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def connect(self, calibrate: bool = True) -> None:
+        self._connected = True
+
+    @property
+    def is_calibrated(self) -> bool:
+        return True
+
+    def calibrate(self) -> None:
+        pass  # a script has nothing to calibrate
+
+    def configure(self) -> None:
+        pass
+
+    def start_trial(self) -> None:
+        """Begin a trial at the next action."""
+        self._t0, self._holding_open = self.clock(), False
+
+    @property
+    def trial_time_s(self) -> float | None:
+        return None if self._t0 is None else self.clock() - self._t0
+
+    def get_action(self) -> dict[str, float]:
+        phase = _record_loop_phase()
+        if phase is not None and phase[0] != self._loop:
+            self._loop = phase[0]
+            if phase[1]:
+                self.start_trial()
+            else:
+                self._holding_open = True
+        if self._holding_open:
+            pose = np.asarray(self.config.open_pose)
+        else:
+            if self._t0 is None:
+                self.start_trial()
+            pose = trial_pose(self.config, self.clock() - self._t0)
+        return {key: math.degrees(a) for key, a in zip(POSITION_FEATURES, pose, strict=True)}
+
+    def send_feedback(self, feedback: dict[str, Any]) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        self._connected = False
