@@ -112,7 +112,11 @@ class DenseTactCamera(Camera):
         self.thread = Thread(target=self._read_loop, name=f"{self}_read_loop", daemon=True)
         self.thread.start()
         try:
-            self.async_read(timeout_ms=max(5000.0, self.config.warmup_s * 1000))
+            # Wait for a first frame without taking it: in lockstep simulation no other frame comes until
+            # the clock moves on, and the first observation must get this one.
+            if not self.new_frame_event.wait(timeout=max(5.0, self.config.warmup_s)):
+                raise TimeoutError(f"{self} gave no frame within {max(5.0, self.config.warmup_s):.0f} s of connecting.")
+            self._check_alive()
             if warmup and self._injected_source is None:
                 deadline = time.perf_counter() + self.config.warmup_s
                 while time.perf_counter() < deadline:

@@ -41,6 +41,8 @@ OPEN_POSE_RAD = {"left_proximal": -0.9, "left_distal": 1.8, "right_proximal": 0.
 # Which way each proximal joint turns to close (the paper closes from -0.9 toward -0.35 and 0.9 to 0.35).
 CLOSING_SIGN = {"left_proximal": 1.0, "right_proximal": -1.0}
 TICKS_PER_TURN = 4096
+# A status packet lost to noise (or, in simulation, to a busy CPU) should cost a retry, not the episode.
+BUS_RETRIES = 2
 
 
 class DenseTactGripper(Robot):
@@ -75,11 +77,13 @@ class DenseTactGripper(Robot):
             motors={joint: Motor(MOTOR_IDS[joint], "xl330-m288", MotorNormMode.DEGREES) for joint in JOINTS},
             calibration=self.calibration,
         )
-        self.tactile = {
+        # The fingertips are cameras too, so that LeRobot's tools (image writer threads, video encoding)
+        # treat them as such.
+        self.cameras = {
             TACTILE_LEFT: DenseTactCamera(config.tactile_left, sources[TACTILE_LEFT]),
             TACTILE_RIGHT: DenseTactCamera(config.tactile_right, sources[TACTILE_RIGHT]),
+            **make_cameras_from_configs(config.cameras),
         }
-        self.cameras = make_cameras_from_configs(config.cameras)
         self._normal_forces: deque[float] = deque(maxlen=config.grasp_force_window)
         self._last_goal: dict[str, float] = {}
         self.grasp_hold: dict[str, float] | None = None  # proximal goals frozen at the force threshold
@@ -100,8 +104,7 @@ class DenseTactGripper(Robot):
 
     @property
     def is_connected(self) -> bool:
-        cams = list(self.tactile.values()) + list(self.cameras.values())
-        return self.bus.is_connected and all(cam.is_connected for cam in cams)
+        return self.bus.is_connected and all(cam.is_connected for cam in self.cameras.values())
 
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
@@ -117,7 +120,7 @@ class DenseTactGripper(Robot):
                     "--robot.type=densetact_gripper` to measure it."
                 )
                 self._write_assembly_calibration()
-        for cam in [*self.tactile.values(), *self.cameras.values()]:
+        for cam in self.cameras.values():
             cam.connect()
         self.configure()
         logger.info(f"{self} connected.")
@@ -206,11 +209,11 @@ class DenseTactGripper(Robot):
     @check_if_not_connected
     def get_observation(self) -> RobotObservation:
         obs: RobotObservation = {}
-        positions = self.bus.sync_read("Present_Position")
-        currents = self.bus.sync_read("Present_Current", normalize=False)
+        positions = self.bus.sync_read("Present_Position", num_retry=BUS_RETRIES)
+        currents = self.bus.sync_read("Present_Current", normalize=False, num_retry=BUS_RETRIES)
         obs.update({f"{j}.pos": float(positions[j]) for j in JOINTS})
         obs.update({f"{j}.current": float(currents[j]) for j in JOINTS})
-        left, wrench = self.tactile[TACTILE_LEFT].async_read_with_wrench(timeout_ms=1000)
+        left, wrench = self.cameras[TACTILE_LEFT].async_read_with_wrench(timeout_ms=1000)
         if wrench is None:
             raise RuntimeError(
                 f"{TACTILE_LEFT} gives no wrench: set --robot.tactile_left.wrench_checkpoint to your sensor's "
@@ -218,9 +221,9 @@ class DenseTactGripper(Robot):
             )
         obs.update({name: float(v) for name, v in zip(WRENCH_FEATURES, wrench, strict=True)})
         obs[TACTILE_LEFT] = left
-        obs[TACTILE_RIGHT] = self.tactile[TACTILE_RIGHT].async_read(timeout_ms=1000)
-        for name, cam in self.cameras.items():
-            obs[name] = cam.read_latest()
+        obs[TACTILE_RIGHT] = self.cameras[TACTILE_RIGHT].async_read(timeout_ms=1000)
+        for name in self.config.cameras:
+            obs[name] = self.cameras[name].read_latest()
         self._update_grasp_hold(float(wrench[0]))
         return obs
 
@@ -245,7 +248,7 @@ class DenseTactGripper(Robot):
                 if joint in goal and (goal[joint] - held) * CLOSING_SIGN[joint] > 0:
                     goal[joint] = held
         if self.config.max_relative_target is not None:
-            present = self.bus.sync_read("Present_Position")
+            present = self.bus.sync_read("Present_Position", num_retry=BUS_RETRIES)
             goal = ensure_safe_goal_position(
                 {j: (g, present[j]) for j, g in goal.items()}, self.config.max_relative_target
             )
@@ -257,7 +260,7 @@ class DenseTactGripper(Robot):
     def disconnect(self) -> None:
         try:
             self.bus.disconnect(self.config.disable_torque_on_disconnect)
-            for cam in [*self.tactile.values(), *self.cameras.values()]:
+            for cam in self.cameras.values():
                 cam.disconnect()
         finally:
             if self.sim is not None:

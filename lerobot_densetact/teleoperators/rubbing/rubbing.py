@@ -6,7 +6,8 @@ recording loop itself: each episode is one call of ``lerobot.scripts.lerobot_rec
 dataset, each reset period one call without. :func:`_record_loop_phase` reads which call is asking (its
 frame, one level up) and the trial restarts when a new recording call begins. That holds across a
 multi-episode session, a re-recorded episode (the re-record starts a fresh recording call) and an episode
-ended early. During a reset period the gripper opens and stays open. Anywhere else (`lerobot-teleoperate`,
+ended early. The same look checks the episode's task string, its label, before the first frame is
+written (`--dataset.single_task="cloth: 2 layers"`). During a reset period the gripper opens and stays open. Anywhere else (`lerobot-teleoperate`,
 `densetact simulate`) the trial runs from the first action, or from :meth:`DenseTactRub.start_trial`.
 """
 
@@ -20,6 +21,7 @@ import numpy as np
 from lerobot.teleoperators.teleoperator import Teleoperator
 
 from lerobot_densetact.constants import JOINTS, POSITION_FEATURES
+from lerobot_densetact.data.labels import parse_task
 
 from .config_rubbing import DenseTactRubConfig
 
@@ -49,11 +51,12 @@ def trial_pose(config: DenseTactRubConfig, t: float) -> np.ndarray:
     return open_pose.copy()
 
 
-def _record_loop_phase() -> tuple[Any, bool] | None:
-    """(an identity of the calling `record_loop` call, whether it records) or None outside one."""
+def _record_loop_phase() -> tuple[Any, bool, str | None] | None:
+    """(an identity of the calling `record_loop` call, whether it records, its task) or None outside one."""
     frame = sys._getframe(2)  # 0: here, 1: get_action, 2: its caller
     if frame.f_code.co_name == "record_loop" and "start_episode_t" in frame.f_locals:
-        return (id(frame), frame.f_locals["start_episode_t"]), frame.f_locals.get("dataset") is not None
+        recording = frame.f_locals.get("dataset") is not None
+        return (id(frame), frame.f_locals["start_episode_t"]), recording, frame.f_locals.get("single_task")
     return None
 
 
@@ -109,6 +112,8 @@ class DenseTactRub(Teleoperator):
         if phase is not None and phase[0] != self._loop:
             self._loop = phase[0]
             if phase[1]:
+                # The task string is the episode's label: refuse it before the first frame is written.
+                parse_task(phase[2] or "")
                 self.start_trial()
             else:
                 self._holding_open = True

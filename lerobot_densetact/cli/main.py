@@ -1,0 +1,34 @@
+"""`densetact`: the project's command. Each subcommand takes LeRobot-style ``--a.b=value`` flags."""
+
+import importlib
+import sys
+
+COMMANDS = {
+    "demo": "simulate, prepare, train and evaluate on the built-in simulator (the main job)",
+    "simulate": "record a labelled LeRobotDataset of simulated trials, every class",
+    "prepare": "compute tactile optical flow and the train/val/test split: a training-ready dataset",
+    "evaluate": "test accuracy, confusion matrix and t-SNE of a trained layer classifier",
+}
+
+
+def usage() -> str:
+    lines = ["usage: densetact <command> [--flag=value ...]   (densetact <command> --help for its flags)", ""]
+    lines += [f"  {name:<10} {text}" for name, text in COMMANDS.items()]
+    lines += ["", "Training is stock LeRobot: lerobot-train --policy.type=layer_classifier --dataset.root=..."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage())
+        return
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"densetact: unknown command {command!r}.\n\n{usage()}", file=sys.stderr)
+        raise SystemExit(2)
+    importlib.import_module(f"lerobot_densetact.cli.{command}").main(rest)
+
+
+if __name__ == "__main__":
+    main()
