@@ -41,6 +41,7 @@ class SimSession:
         height: int,
         physics_hz: float = 1000.0,
         lockstep: bool = False,
+        factory_new: bool = False,
     ):
         self.lockstep = lockstep
         self.width, self.height, self.physics_hz = width, height, physics_hz
@@ -52,8 +53,11 @@ class SimSession:
         self._closed = False
         self.world = World(material, layers, seed, width=width, height=height, physics_hz=physics_hz)
         self.bus = VirtualDynamixelBus(self.world.motors, before_access=self.sync, lock=self.lock)
-        for device in self.bus.devices:
-            device.memory[8] = ASSEMBLED_BAUD_REGISTER
+        for motor_id, device in enumerate(self.bus.devices, start=1):
+            if factory_new:  # straight from the box: every motor is ID 1 at 57600 bps
+                device.memory[7], device.memory[8] = 1, 1
+            else:  # as `lerobot-setup-motors` leaves them
+                device.memory[7], device.memory[8] = motor_id, ASSEMBLED_BAUD_REGISTER
 
     @property
     def port(self) -> str:
@@ -92,6 +96,12 @@ class SimSession:
                     setattr(after, name, getattr(before, name))
                 after.goal_position = int(after.present_position)
                 device.motor = after
+
+    def plug_only(self, index: int | None) -> None:
+        """Cable only motor ``index`` (bus order) to the board, as `lerobot-setup-motors` asks a person to;
+        None plugs them all back."""
+        with self.lock:
+            self.bus.plugged = None if index is None else {index}
 
     def frame_source(self, side: str, fps: float, with_wrench: bool) -> SimFrameSource:
         return SimFrameSource(self, side, fps, with_wrench)

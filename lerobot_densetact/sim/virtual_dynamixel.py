@@ -269,6 +269,8 @@ class VirtualDynamixelBus:
         self.before_access = before_access or (lambda: None)
         self.lock = lock or threading.RLock()
         self.packets_served = 0
+        # Which motors are cabled to the board (indices into `devices`); None: all of them.
+        self.plugged: set[int] | None = None
         self._master, self._slave = os.openpty()
         tty.setraw(self._master)
         self.port = os.ttyname(self._slave)
@@ -326,7 +328,13 @@ class VirtualDynamixelBus:
 
     def _listening(self, motor_id: int | None = None) -> list[VirtualXL330]:
         baud = self._host_baudrate()
-        return [d for d in self.devices if d.baudrate == baud and (motor_id is None or d.id == motor_id)]
+        return [
+            d
+            for i, d in enumerate(self.devices)
+            if (self.plugged is None or i in self.plugged)
+            and d.baudrate == baud
+            and (motor_id is None or d.id == motor_id)
+        ]
 
     def _answer(self, motor_id: int, body: bytes) -> bytes:
         instruction, params = body[0], body[1:]

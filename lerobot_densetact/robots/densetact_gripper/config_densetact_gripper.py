@@ -19,6 +19,8 @@ class DenseTactSimConfig:
     # Set by `densetact simulate`: simulated time then advances one frame per recorded frame instead of
     # following the wall clock, which is what `lerobot-record` needs.
     lockstep: bool = False
+    # Motors straight from the box (all ID 1 at 57600 bps), to rehearse `lerobot-setup-motors`.
+    factory_new: bool = False
 
 
 @RobotConfig.register_subclass("densetact_gripper")

@@ -66,6 +66,7 @@ class DenseTactGripper(Robot):
                 height=config.tactile_left.height,
                 physics_hz=config.sim.physics_hz,
                 lockstep=config.sim.lockstep,
+                factory_new=config.sim.factory_new,
             )
             port = self.sim.port
             sources = {
@@ -203,8 +204,12 @@ class DenseTactGripper(Robot):
     def setup_motors(self) -> None:
         for joint in reversed(JOINTS):
             input(f"Connect the controller board to the '{joint}' motor only and press enter.")
+            if self.sim is not None:  # the simulator's stand-in for the person replugging the cable
+                self.sim.plug_only(JOINTS.index(joint))
             self.bus.setup_motor(joint)
             print(f"'{joint}' motor id set to {self.bus.motors[joint].id}")
+        if self.sim is not None:
+            self.sim.plug_only(None)
 
     @check_if_not_connected
     def get_observation(self) -> RobotObservation:
