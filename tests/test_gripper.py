@@ -1,0 +1,124 @@
+"""The gripper on the simulator, through its real driver stack: features, force-limited closing, errors."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lerobot_densetact.cameras.densetact import DenseTactCamera, DenseTactCameraConfig
+from lerobot_densetact.constants import STATE_FEATURES
+from lerobot_densetact.robots.densetact_gripper import (
+    DenseTactGripper,
+    DenseTactGripperConfig,
+    DenseTactSimConfig,
+)
+from lerobot_densetact.teleoperators.rubbing import DenseTactRub, DenseTactRubConfig
+
+W, H = 64, 48
+
+
+def gripper_config(tmp_path: Path, **sim) -> DenseTactGripperConfig:
+    camera = {"width": W, "height": H, "fps": 10}
+    return DenseTactGripperConfig(
+        port="sim",
+        calibration_dir=tmp_path / "calibration",
+        tactile_left=DenseTactCameraConfig(**camera),
+        tactile_right=DenseTactCameraConfig(**camera),
+        sim=DenseTactSimConfig(lockstep=True, **sim),
+    )
+
+
+def run_trial(robot: DenseTactGripper, teleop: DenseTactRub, frames: int) -> list[tuple[dict, dict, dict]]:
+    teleop.clock = robot.sim.now
+    teleop.start_trial()
+    log = []
+    for _ in range(frames):
+        obs = robot.get_observation()
+        action = teleop.get_action()
+        log.append((obs, action, robot.send_action(action)))
+        robot.sim.advance(0.1)
+    return log
+
+
+@pytest.fixture
+def gripper(tmp_path):
+    robot = DenseTactGripper(gripper_config(tmp_path, layers=2, seed=3))
+    robot.connect()
+    yield robot
+    if robot.is_connected:
+        robot.disconnect()
+
+
+def test_features_are_known_before_connecting(tmp_path):
+    robot = DenseTactGripper(gripper_config(tmp_path))
+    features = robot.observation_features
+    assert list(features)[: len(STATE_FEATURES)] == list(STATE_FEATURES)
+    assert features["tactile_left"] == (H, W, 3) and features["tactile_right"] == (H, W, 3)
+    assert set(robot.action_features) == {f"{j}.pos" for j in ("left_proximal", "left_distal", "right_proximal", "right_distal")}
+    robot.sim.close()
+
+
+def test_observation_matches_its_features(gripper):
+    obs = gripper.get_observation()
+    assert set(obs) == set(gripper.observation_features)
+    assert obs["tactile_left"].shape == (H, W, 3) and obs["tactile_left"].dtype == np.uint8
+    # Calibrated at the assembly zero, the gripper reads the open pose it rests in.
+    assert obs["left_proximal.pos"] == pytest.approx(np.degrees(-0.9), abs=0.5)
+    assert obs["right_distal.pos"] == pytest.approx(np.degrees(-1.8), abs=0.5)
+
+
+def test_closing_stops_at_the_force_threshold_whatever_is_commanded(gripper):
+    cfg = DenseTactRubConfig(settle_s=0.5, rub_periods=0, release_s=0.0)
+    log = run_trial(gripper, DenseTactRub(cfg), frames=int((cfg.settle_s + cfg.close_s) * 10))
+    assert gripper.grasp_hold is not None, "the threshold was never reached"
+    held = gripper.grasp_hold["left_proximal"]
+    commanded = [a["left_proximal.pos"] for _, a, _ in log]
+    sent = [s["left_proximal.pos"] for _, _, s in log]
+    assert max(sent) == pytest.approx(held)
+    assert commanded[-1] > held + 1.0  # the script asked for more; the gripper refused
+    forces = [o["tactile_left.fx"] for o, _, _ in log[-10:]]
+    assert np.mean(forces) >= 0.8 * gripper.config.grasp_force_threshold
+
+
+def test_disconnect_turns_torque_off(gripper):
+    motors = gripper.sim.world.motors
+    assert all(m.torque_enabled for m in motors)
+    gripper.disconnect()
+    assert not any(m.torque_enabled for m in motors)
+
+
+def test_unknown_action_key_is_refused(gripper):
+    with pytest.raises(ValueError, match="gripper takes"):
+        gripper.send_action({"wrist.pos": 0.0})
+
+
+def test_sim_options_with_a_real_port_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="--robot.port=sim"):
+        DenseTactGripperConfig(port="/dev/ttyACM0", sim=DenseTactSimConfig(layers=3))
+
+
+def test_missing_serial_port_lists_the_ports_there_are(tmp_path):
+    cfg = gripper_config(tmp_path)
+    cfg.port, cfg.sim = "/dev/ttyDOESNOTEXIST", DenseTactSimConfig()
+    robot = DenseTactGripper(cfg)
+    with pytest.raises(ConnectionError, match=r"Ports on this machine: .*--robot\.port=sim"):
+        robot.connect()
+
+
+def test_a_silent_motor_is_named(tmp_path):
+    robot = DenseTactGripper(gripper_config(tmp_path))
+    robot.sim.bus.plugged = {0, 1, 3}  # right_proximal's cable is out
+    with pytest.raises(ConnectionError, match=r"right_proximal \(ID 3\)"):
+        robot.connect()
+    robot.sim.close()
+
+
+def test_a_camera_that_does_not_open_says_how_to_find_one():
+    camera = DenseTactCamera(DenseTactCameraConfig(index_or_path=Path("/dev/video-none"), width=W, height=H))
+    with pytest.raises(ConnectionError, match="lerobot-find-cameras"):
+        camera.connect()
+
+
+def test_mismatched_sensor_sizes_are_refused():
+    with pytest.raises(ValueError, match="same image size"):
+        DenseTactGripperConfig(port="sim", tactile_left=DenseTactCameraConfig(width=64, height=48))
