@@ -54,7 +54,9 @@ def test_features_are_known_before_connecting(tmp_path):
     features = robot.observation_features
     assert list(features)[: len(STATE_FEATURES)] == list(STATE_FEATURES)
     assert features["tactile_left"] == (H, W, 3) and features["tactile_right"] == (H, W, 3)
-    assert set(robot.action_features) == {f"{j}.pos" for j in ("left_proximal", "left_distal", "right_proximal", "right_distal")}
+    assert set(robot.action_features) == {
+        f"{j}.pos" for j in ("left_proximal", "left_distal", "right_proximal", "right_distal")
+    }
     robot.sim.close()
 
 

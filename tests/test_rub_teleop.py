@@ -58,10 +58,10 @@ def test_every_recording_loop_restarts_the_trial_and_resets_hold_it_open():
     teleop = DenseTactRub(DenseTactRubConfig())
     teleop.clock = clock
     steps = 120  # 12 s: stops mid-rub, like an episode cut short
-    first = record_loop(teleop, object(), "cloth: 2 layers", 1.0, clock, steps)
-    reset = record_loop(teleop, None, "cloth: 2 layers", 2.0, clock, 30)
+    first = record_loop(teleop, object(), "2 layers of cloth", 1.0, clock, steps)
+    reset = record_loop(teleop, None, "2 layers of cloth", 2.0, clock, 30)
     # A re-recorded episode is just the next recording loop.
-    second = record_loop(teleop, object(), "cloth: 2 layers", 3.0, clock, steps)
+    second = record_loop(teleop, object(), "2 layers of cloth", 3.0, clock, steps)
     # Each episode holds the trial from its first frame (up to one closing step of clock rounding).
     np.testing.assert_allclose(
         [list(a.values()) for a in first], [list(a.values()) for a in second], atol=math.degrees(0.55 / 150)
@@ -73,7 +73,7 @@ def test_every_recording_loop_restarts_the_trial_and_resets_hold_it_open():
 
 def test_a_task_that_is_no_label_stops_recording_before_the_first_frame():
     teleop = DenseTactRub(DenseTactRubConfig())
-    with pytest.raises(ValueError, match="cloth: 2 layers"):
+    with pytest.raises(ValueError, match="2 layers of cloth"):
         record_loop(teleop, object(), "pick up the towel", 1.0, FakeClock(), 1)
 
 

@@ -90,7 +90,9 @@ def test_corrupted_packet_and_wrong_baud_rate_get_no_answer(vbus):
 
 
 def test_read_of_an_address_past_the_table_is_a_range_error(vbus):
-    reply = raw_exchange(vbus, instruction_packet(1, READ, (140).to_bytes(2, "little") + (20).to_bytes(2, "little")))
+    reply = raw_exchange(
+        vbus, instruction_packet(1, READ, (140).to_bytes(2, "little") + (20).to_bytes(2, "little"))
+    )
     assert reply[8] == 4  # status error: data range
 
 
@@ -100,7 +102,9 @@ def test_lerobot_driver_reads_writes_and_applies_homing_offset(vbus):
     )
     bus.connect()
     try:
-        assert bus.sync_read("Present_Position", normalize=False) == {f"m{i}": 1000 + 100 * i for i in range(4)}
+        assert bus.sync_read("Present_Position", normalize=False) == {
+            f"m{i}": 1000 + 100 * i for i in range(4)
+        }
         assert bus.sync_read("Present_Current", normalize=False)["m0"] == -7  # signed
         bus.write("Homing_Offset", "m1", 250)
         assert bus.read("Present_Position", "m1", normalize=False) == 1350

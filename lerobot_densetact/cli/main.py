@@ -14,7 +14,10 @@ COMMANDS = {
 def usage() -> str:
     lines = ["usage: densetact <command> [--flag=value ...]   (densetact <command> --help for its flags)", ""]
     lines += [f"  {name:<10} {text}" for name, text in COMMANDS.items()]
-    lines += ["", "Training is stock LeRobot: lerobot-train --policy.type=layer_classifier --dataset.root=..."]
+    lines += [
+        "",
+        "Training is stock LeRobot: lerobot-train --policy.type=layer_classifier --dataset.root=...",
+    ]
     return "\n".join(lines)
 
 

@@ -67,9 +67,13 @@ class SimulateConfig:
             raise ValueError(f"episodes_per_class must be at least 1, got {self.episodes_per_class}.")
         bad = [k for k in self.layers if not 0 <= k <= MAX_LAYERS]
         if bad or not self.layers:
-            raise ValueError(f"layers must be a non-empty list of counts from 0 to {MAX_LAYERS}, got {self.layers}.")
+            raise ValueError(
+                f"layers must be a non-empty list of counts from 0 to {MAX_LAYERS}, got {self.layers}."
+            )
         if self.width <= 0 or self.height <= 0 or self.fps <= 0:
-            raise ValueError(f"width, height and fps must be positive, got {self.width}x{self.height} at {self.fps}.")
+            raise ValueError(
+                f"width, height and fps must be positive, got {self.width}x{self.height} at {self.fps}."
+            )
 
 
 def trial_seed(seed: int, material: str, layers: int, episode: int) -> int:

@@ -1,7 +1,8 @@
-"""The episode label: its task string, e.g. ``cloth: 2 layers``.
+"""The episode label: its task string, e.g. ``2 layers of cloth``.
 
 The label travels as LeRobot's task string, never as an observation, so that no model can read it. This
-module is the only place that writes or parses it.
+module is the only place that writes or parses it. The format has no colon: LeRobot's command line reads
+``--dataset.single_task="cloth: 2 layers"`` as YAML, i.e. as a dict, not as text.
 """
 
 import re
@@ -9,7 +10,7 @@ from dataclasses import dataclass
 
 MAX_LAYERS = 5  # the paper's classes are 0..3; the simulator goes further for change-detection work
 
-_TASK_RE = re.compile(r"^\s*([a-z][a-z0-9_\-]*)\s*:\s*(\d+)\s+layers?\s*$")
+_TASK_RE = re.compile(r"^\s*(\d+)\s+layers?\s+of\s+([a-z][a-z0-9_\-]*)\s*$")
 
 
 @dataclass(frozen=True)
@@ -19,21 +20,22 @@ class Label:
 
 
 def format_task(material: str, layers: int) -> str:
-    """The task string for ``layers`` layers of ``material``: ``cloth: 1 layer``, ``paper: 3 layers``."""
+    """The task string for ``layers`` layers of ``material``: ``1 layer of cloth``, ``3 layers of paper``."""
     label = Label(material, layers)
     _validate(label, text=f"{material!r}, {layers!r}")
-    return f"{material}: {layers} layer" + ("" if layers == 1 else "s")
+    return f"{layers} layer{'' if layers == 1 else 's'} of {material}"
 
 
 def parse_task(task: str) -> Label:
     """Parse a task string written by :func:`format_task`; raise a ValueError that shows the format."""
     match = _TASK_RE.match(task.lower()) if isinstance(task, str) else None
     if match is None:
+        hint = " (a colon makes LeRobot's command line read it as a dict)" if isinstance(task, dict) else ""
         raise ValueError(
-            f"Cannot read a layer label from the task {task!r}. Expected '<material>: <n> layers', "
-            f"for example 'cloth: 2 layers' or 'paper: 1 layer' (n from 0 to {MAX_LAYERS})."
+            f"Cannot read a layer label from the task {task!r}{hint}. Expected '<n> layers of <material>', "
+            f"for example '2 layers of cloth' or '1 layer of paper' (n from 0 to {MAX_LAYERS})."
         )
-    label = Label(match.group(1), int(match.group(2)))
+    label = Label(match.group(2), int(match.group(1)))
     _validate(label, text=repr(task))
     return label
 

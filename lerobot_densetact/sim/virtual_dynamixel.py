@@ -12,6 +12,7 @@ rejects writes to EEPROM while its torque is on.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import termios
@@ -84,7 +85,6 @@ REGISTERS: dict[str, tuple[int, int, bool, int]] = {
     "Present_Temperature": (146, 1, False, 30),
 }
 TABLE_SIZE = 147
-_BY_ADDRESS = {addr: name for name, (addr, *_rest) in REGISTERS.items()}
 
 # Registers whose value is the simulated motor's, not the table's. Positions go through the homing offset
 # and drive mode exactly as the firmware applies them: Present = sign * actual + offset.
@@ -153,7 +153,7 @@ class VirtualXL330:
     def __init__(self, motor: Any, motor_id: int):
         self.motor = motor
         self.memory = bytearray(TABLE_SIZE)
-        for name, (addr, size, signed, value) in REGISTERS.items():
+        for addr, size, signed, value in REGISTERS.values():
             self.memory[addr : addr + size] = value.to_bytes(size, "little", signed=signed)
         self._store("ID", motor_id)
         self.motor.goal_position = int(self.motor.present_position)
@@ -282,10 +282,8 @@ class VirtualDynamixelBus:
         self._stop.set()
         self._thread.join(timeout=2.0)
         for fd in (self._master, self._slave):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
 
     def _host_baudrate(self) -> int:
         """The baud rate the driver configured on its side of the line (pyserial sets it with termios)."""
@@ -354,8 +352,9 @@ class VirtualDynamixelBus:
                 error, data = device.read(addr, length)
                 return status_packet(device.id, error, data)
             if instruction == WRITE and len(params) >= 2:
+                # The reply carries the ID the packet was sent to, even when the write changed it.
                 error = device.write(int.from_bytes(params[:2], "little"), params[2:])
-                return status_packet(device.id, error)
+                return status_packet(motor_id, error)
             if instruction == REBOOT:
                 return status_packet(device.id, 0)
             return status_packet(device.id, ERR_INSTRUCTION)

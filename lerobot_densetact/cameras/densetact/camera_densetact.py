@@ -49,7 +49,10 @@ class V4L2FrameSource:
         if config.exposure is not None:
             self.capture.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2 "manual mode"
             self.capture.set(cv2.CAP_PROP_EXPOSURE, config.exposure)
-        size = (int(self.capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self.capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        size = (
+            int(self.capture.get(cv2.CAP_PROP_FRAME_WIDTH)),
+            int(self.capture.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+        )
         if size != (config.width, config.height):
             self.capture.release()
             raise RuntimeError(
@@ -115,7 +118,9 @@ class DenseTactCamera(Camera):
             # Wait for a first frame without taking it: in lockstep simulation no other frame comes until
             # the clock moves on, and the first observation must get this one.
             if not self.new_frame_event.wait(timeout=max(5.0, self.config.warmup_s)):
-                raise TimeoutError(f"{self} gave no frame within {max(5.0, self.config.warmup_s):.0f} s of connecting.")
+                raise TimeoutError(
+                    f"{self} gave no frame within {max(5.0, self.config.warmup_s):.0f} s of connecting."
+                )
             self._check_alive()
             if warmup and self._injected_source is None:
                 deadline = time.perf_counter() + self.config.warmup_s

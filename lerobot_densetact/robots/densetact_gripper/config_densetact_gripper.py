@@ -30,8 +30,12 @@ class DenseTactGripperConfig(RobotConfig):
     port: str
 
     # The two fingertips. `tactile_left` is the calibrated one: its images also give the wrench.
-    tactile_left: DenseTactCameraConfig = field(default_factory=lambda: DenseTactCameraConfig(index_or_path=0))
-    tactile_right: DenseTactCameraConfig = field(default_factory=lambda: DenseTactCameraConfig(index_or_path=2))
+    tactile_left: DenseTactCameraConfig = field(
+        default_factory=lambda: DenseTactCameraConfig(index_or_path=0)
+    )
+    tactile_right: DenseTactCameraConfig = field(
+        default_factory=lambda: DenseTactCameraConfig(index_or_path=2)
+    )
     # Any other cameras, e.g. a scene camera for the policy that runs after the layer count.
     cameras: dict[str, CameraConfig] = field(default_factory=dict)
 

@@ -94,7 +94,10 @@ class DenseTactGripper(Robot):
         floats = dict.fromkeys(POSITION_FEATURES + CURRENT_FEATURES + WRENCH_FEATURES, float)
         images = {
             name: (cam.height, cam.width, 3)
-            for name, cam in [(TACTILE_LEFT, self.config.tactile_left), (TACTILE_RIGHT, self.config.tactile_right)]
+            for name, cam in [
+                (TACTILE_LEFT, self.config.tactile_left),
+                (TACTILE_RIGHT, self.config.tactile_right),
+            ]
             + list(self.config.cameras.items())
         }
         return {**floats, **images}
@@ -199,7 +202,7 @@ class DenseTactGripper(Robot):
                 self.bus.write("Position_D_Gain", joint, self.config.position_d_gain)
         self._normal_forces.clear()
         self.grasp_hold = None
-        self._last_goal = self.bus.sync_read("Present_Position")
+        self._last_goal = {}
 
     def setup_motors(self) -> None:
         for joint in reversed(JOINTS):
@@ -229,24 +232,30 @@ class DenseTactGripper(Robot):
         obs[TACTILE_RIGHT] = self.cameras[TACTILE_RIGHT].async_read(timeout_ms=1000)
         for name in self.config.cameras:
             obs[name] = self.cameras[name].read_latest()
-        self._update_grasp_hold(float(wrench[0]))
+        self._update_grasp_hold(float(wrench[0]), positions)
         return obs
 
-    def _update_grasp_hold(self, normal_force: float) -> None:
+    def _update_grasp_hold(self, normal_force: float, positions: dict[str, float]) -> None:
         self._normal_forces.append(normal_force)
         mean = float(np.mean(self._normal_forces))
         if self.grasp_hold is None and len(self._normal_forces) == self._normal_forces.maxlen:
             if mean >= self.config.grasp_force_threshold:
-                self.grasp_hold = {j: self._last_goal[j] for j in CLOSING_SIGN}
+                # Hold the last goal, as the paper's loop stopped stepping its command.
+                self.grasp_hold = {j: self._last_goal.get(j, positions[j]) for j in CLOSING_SIGN}
                 logger.info(f"Grasp force {mean:.2f} N reached: proximal joints held at {self.grasp_hold}.")
-        elif self.grasp_hold is not None and mean < self.config.grasp_release_fraction * self.config.grasp_force_threshold:
+        elif (
+            self.grasp_hold is not None
+            and mean < self.config.grasp_release_fraction * self.config.grasp_force_threshold
+        ):
             self.grasp_hold = None
 
     @check_if_not_connected
     def send_action(self, action: RobotAction) -> RobotAction:
         unknown = [k for k in action if k not in self.action_features]
         if unknown:
-            raise ValueError(f"Unknown action keys {unknown}; the gripper takes {list(self.action_features)}.")
+            raise ValueError(
+                f"Unknown action keys {unknown}; the gripper takes {list(self.action_features)}."
+            )
         goal = {key.removesuffix(".pos"): float(val) for key, val in action.items()}
         if self.grasp_hold is not None:
             for joint, held in self.grasp_hold.items():

@@ -1,0 +1,189 @@
+"""Stock LeRobot commands, typed as a user would, on the simulated gripper; and plugin discovery from a
+regular (non-editable) install."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lerobot.datasets import LeRobotDataset
+
+from lerobot_densetact.constants import FPS, STATE_FEATURES
+
+BIN = Path(sys.executable).parent
+SMALL = [
+    f"--robot.tactile_{side}.{key}={value}"
+    for side in ("left", "right")
+    for key, value in (("width", 64), ("height", 48), ("fps", 10))
+]
+# A short trial (0.5 s open, 2 s closing, one 4 s rub period, 0.5 s release) keeps the test under a minute.
+SHORT_TRIAL = [
+    "--teleop.type=densetact_rub",
+    "--teleop.settle_s=0.5",
+    "--teleop.close_steps=40",
+    "--teleop.rub_periods=1",
+    "--teleop.release_s=0.5",
+]
+
+
+def run(
+    command: list[str], tmp_path: Path, stdin: str = "", timeout: int = 240
+) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "HF_HUB_OFFLINE": "1"}
+    result = subprocess.run(
+        command, input=stdin, capture_output=True, text=True, timeout=timeout, env=env, cwd=tmp_path
+    )
+    assert result.returncode == 0, f"{command[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    return result
+
+
+@pytest.mark.slow
+def test_lerobot_record_writes_one_whole_trial_per_episode(tmp_path):
+    root = tmp_path / "recorded"
+    run(
+        [
+            str(BIN / "lerobot-record"),
+            "--robot.type=densetact_gripper",
+            "--robot.port=sim",
+            "--robot.id=sim_test",
+            f"--robot.calibration_dir={tmp_path / 'calibration'}",
+            "--robot.sim.layers=2",
+            *SMALL,
+            *SHORT_TRIAL,
+            "--dataset.repo_id=local/recorded",
+            f"--dataset.root={root}",
+            "--dataset.single_task=2 layers of cloth",
+            "--dataset.num_episodes=2",
+            "--dataset.episode_time_s=7",
+            "--dataset.reset_time_s=2",
+            f"--dataset.fps={FPS}",
+            "--dataset.push_to_hub=false",
+            "--play_sounds=false",
+        ],
+        tmp_path,
+    )
+    dataset = LeRobotDataset("local/recorded", root=root)
+    assert dataset.fps == FPS and dataset.num_episodes == 2
+    assert dataset.meta.features["observation.state"]["names"] == list(STATE_FEATURES)
+    assert dataset.meta.features["observation.images.tactile_left"]["shape"] == (48, 64, 3)
+    state = np.stack([dataset.hf_dataset[i]["observation.state"].numpy() for i in range(len(dataset))])
+    episodes = np.asarray(dataset.hf_dataset["episode_index"])
+    left_proximal = STATE_FEATURES.index("left_proximal.pos")
+    fx = STATE_FEATURES.index("tactile_left.fx")
+    for episode in (0, 1):
+        trial = state[episodes == episode]
+        assert len(trial) >= 60  # about 7 s at 10 Hz
+        # Every episode opens with the gripper open, not in contact, then grasps.
+        assert trial[0, left_proximal] == pytest.approx(math.degrees(-0.9), abs=1.0)
+        assert abs(trial[0, fx]) < 0.2
+        assert trial[:, fx].max() > 1.0
+        assert trial[:, left_proximal].max() > trial[0, left_proximal] + 5
+    assert dataset.meta.tasks.index.tolist() == ["2 layers of cloth"]
+
+
+@pytest.mark.slow
+def test_lerobot_calibrate_zeros_the_joints_at_the_open_pose(tmp_path):
+    calibration = tmp_path / "calibration"
+    run(
+        [
+            str(BIN / "lerobot-calibrate"),
+            "--robot.type=densetact_gripper",
+            "--robot.port=sim",
+            "--robot.id=bench",
+            f"--robot.calibration_dir={calibration}",
+            *SMALL,
+        ],
+        tmp_path,
+        stdin="\n",
+    )
+    saved = json.loads((calibration / "bench.json").read_text())
+    assert set(saved) == {"left_proximal", "left_distal", "right_proximal", "right_distal"}
+    # The simulated fingers rest in the open pose, so the measured offsets are the encoder's quantisation.
+    assert all(abs(m["homing_offset"]) <= 2 for m in saved.values())
+
+
+@pytest.mark.slow
+def test_lerobot_setup_motors_gives_factory_motors_their_ids(tmp_path):
+    result = run(
+        [
+            str(BIN / "lerobot-setup-motors"),
+            "--robot.type=densetact_gripper",
+            "--robot.port=sim",
+            "--robot.sim.factory_new=true",
+            *SMALL,
+        ],
+        tmp_path,
+        stdin="\n" * 4,
+    )
+    for joint, motor_id in (
+        ("right_distal", 4),
+        ("right_proximal", 3),
+        ("left_distal", 2),
+        ("left_proximal", 1),
+    ):
+        assert f"'{joint}' motor id set to {motor_id}" in result.stdout
+
+
+def test_setup_motors_writes_ids_and_baud_rate_into_the_motors(tmp_path, monkeypatch):
+    from test_gripper import gripper_config
+
+    from lerobot_densetact.robots.densetact_gripper import DenseTactGripper
+
+    monkeypatch.setattr("builtins.input", lambda prompt="": "")
+    robot = DenseTactGripper(gripper_config(tmp_path, factory_new=True))
+    assert [d.id for d in robot.sim.bus.devices] == [1, 1, 1, 1]
+    robot.setup_motors()
+    assert [d.id for d in robot.sim.bus.devices] == [1, 2, 3, 4]
+    assert [d.baudrate for d in robot.sim.bus.devices] == [1_000_000] * 4
+    robot.bus.port_handler.closePort()
+    robot.sim.close()
+
+
+@pytest.mark.slow
+def test_plugin_is_discovered_from_a_regular_install(tmp_path):
+    repo = Path(__file__).resolve().parents[1]
+    wheels, target = tmp_path / "wheels", tmp_path / "site"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", wheels, repo],
+        check=True,
+        capture_output=True,
+    )
+    (wheel,) = wheels.glob("lerobot_robot_densetact-*.whl")
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", target, wheel],
+        check=True,
+        capture_output=True,
+    )
+    probe = (
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "register_third_party_plugins()\n"
+        "import lerobot_densetact\n"
+        "from lerobot.robots.config import RobotConfig\n"
+        "from lerobot.teleoperators.config import TeleoperatorConfig\n"
+        "from lerobot.configs.policies import PreTrainedConfig\n"
+        "from lerobot.cameras.configs import CameraConfig\n"
+        "print(lerobot_densetact.__file__)\n"
+        "print(RobotConfig.get_choice_class('densetact_gripper').__name__)\n"
+        "print(TeleoperatorConfig.get_choice_class('densetact_rub').__name__)\n"
+        "print(PreTrainedConfig.get_choice_class('layer_classifier').__name__)\n"
+        "print(CameraConfig.get_choice_class('densetact').__name__)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe],
+        env={**os.environ, "PYTHONPATH": str(target)},
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    assert out[0].startswith(str(target))  # the installed copy, not the source tree
+    assert out[1:] == [
+        "DenseTactGripperConfig",
+        "DenseTactRubConfig",
+        "LayerClassifierConfig",
+        "DenseTactCameraConfig",
+    ]
