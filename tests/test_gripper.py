@@ -70,14 +70,16 @@ def test_observation_matches_its_features(gripper):
 
 
 def test_closing_stops_at_the_force_threshold_whatever_is_commanded(gripper):
-    cfg = DenseTactRubConfig(settle_s=0.5, rub_periods=0, release_s=0.0)
+    # Command the proximal joints far past any contact: only the force limit can stop them.
+    cfg = DenseTactRubConfig(settle_s=0.5, rub_periods=0, release_s=0.0, close_pose=[-0.05, 1.8, 0.05, -1.8])
     log = run_trial(gripper, DenseTactRub(cfg), frames=int((cfg.settle_s + cfg.close_s) * 10))
     assert gripper.grasp_hold is not None, "the threshold was never reached"
     held = gripper.grasp_hold["left_proximal"]
     commanded = [a["left_proximal.pos"] for _, a, _ in log]
     sent = [s["left_proximal.pos"] for _, _, s in log]
     assert max(sent) == pytest.approx(held)
-    assert commanded[-1] > held + 1.0  # the script asked for more; the gripper refused
+    assert commanded[-1] > held + 5.0  # the script asked for more; the gripper refused
+    assert log[-1][0]["left_proximal.pos"] < held + 2.0  # and the finger stayed where it touched
     forces = [o["tactile_left.fx"] for o, _, _ in log[-10:]]
     assert np.mean(forces) >= 0.8 * gripper.config.grasp_force_threshold
 
