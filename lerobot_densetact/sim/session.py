@@ -53,6 +53,12 @@ class SimSession:
         self._closed = False
         self.world = World(material, layers, seed, width=width, height=height, physics_hz=physics_hz)
         self.bus = VirtualDynamixelBus(self.world.motors, before_access=self.sync, lock=self.lock)
+        # Physics runs here, not in the bus thread, so that a packet is answered within the driver's timeout
+        # (about 34 ms at 1 Mbps) however much simulated time has to be caught up.
+        self._follower = None
+        if not lockstep:
+            self._follower = threading.Thread(target=self._follow_wall_clock, name="sim-physics", daemon=True)
+            self._follower.start()
         for motor_id, device in enumerate(self.bus.devices, start=1):
             if factory_new:  # straight from the box: every motor is ID 1 at 57600 bps
                 device.memory[7], device.memory[8] = 1, 1
@@ -75,12 +81,19 @@ class SimSession:
                 self.world.step(lag)
 
     def advance(self, dt_s: float) -> None:
-        """Lockstep only: move the clock ``dt_s`` on and wake whoever waits for a frame."""
+        """Lockstep only: move the clock ``dt_s`` on, step the world there and wake whoever waits for a frame."""
         if not self.lockstep:
             raise RuntimeError("advance() drives a lockstep session; this one follows the wall clock.")
+        self.bus.drain()  # the last goal positions are in the motors before time moves on
         with self.ticked:
             self._lockstep_time += dt_s
+            self.sync()
             self.ticked.notify_all()
+
+    def _follow_wall_clock(self, period_s: float = 0.005) -> None:
+        while not self._closed:
+            self.sync()
+            time.sleep(period_s)
 
     def new_trial(self, material: str, layers: int, seed: int) -> None:
         """Put a fresh stack in the gripper (a new trial), keeping the motors' configuration, as a person

@@ -13,10 +13,13 @@ rejects writes to EEPROM while its torque is on.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
 import select
+import struct
 import termios
 import threading
+import time
 import tty
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -189,6 +192,18 @@ class VirtualXL330:
                 self._store(name, int(getattr(m, attr)))
         self._store("Moving", int(abs(int(m.present_velocity)) > self._stored("Moving_Threshold")))
 
+    @property
+    def alert(self) -> int:
+        """The status packets' alert bit, set while a hardware error is latched."""
+        return 0x80 if self._stored("Hardware_Error_Status") else 0
+
+    def fault(self, bits: int) -> None:
+        """Latch a hardware error (bit 5 overload, 2 overheating, 4 electrical shock, 0 input voltage).
+        Like the firmware with its factory Shutdown mask, the motor then drops its torque until rebooted."""
+        self._store("Hardware_Error_Status", bits)
+        if bits & self._stored("Shutdown"):
+            self.motor.torque_enabled = False
+
     def read(self, addr: int, length: int) -> tuple[int, bytes]:
         if addr < 0 or length < 0 or addr + length > TABLE_SIZE:
             return ERR_DATA_RANGE, b""
@@ -201,6 +216,8 @@ class VirtualXL330:
             return ERR_DATA_RANGE
         if addr < EEPROM_END and self.motor.torque_enabled:
             return ERR_ACCESS
+        if self.alert and addr <= REGISTERS["Torque_Enable"][0] < addr + len(data):
+            return ERR_ACCESS  # a latched error keeps the torque off until a reboot
         staged = bytearray(self.memory)
         staged[addr : addr + len(data)] = data
         touched = [
@@ -275,6 +292,7 @@ class VirtualDynamixelBus:
         tty.setraw(self._master)
         self.port = os.ttyname(self._slave)
         self._stop = threading.Event()
+        self._processing = threading.Lock()
         self._thread = threading.Thread(target=self._serve, name="virtual-dynamixel", daemon=True)
         self._thread.start()
 
@@ -299,11 +317,25 @@ class VirtualDynamixelBus:
             ready, _, _ = select.select([self._master], [], [], 0.05)
             if not ready:
                 continue
-            try:
-                buffer += os.read(self._master, 4096)
-            except OSError:
-                return
-            buffer = self._consume(buffer)
+            with self._processing:
+                try:
+                    buffer += os.read(self._master, 4096)
+                except OSError:
+                    return
+                buffer = self._consume(buffer)
+
+    def drain(self) -> None:
+        """Return once every byte the driver has written so far has been answered or applied.
+
+        A sync write gets no reply, so without this a lockstep clock could step the world before the new
+        goal positions reach the motors.
+        """
+        while True:
+            with self._processing:
+                waiting = struct.unpack("i", fcntl.ioctl(self._master, termios.FIONREAD, b"\0\0\0\0"))[0]
+                if waiting == 0:
+                    return
+            time.sleep(0.0002)
 
     def _consume(self, buffer: bytes) -> bytes:
         """Answer every complete packet in ``buffer``; return what is left (an incomplete packet)."""
@@ -345,25 +377,28 @@ class VirtualDynamixelBus:
             if not targets:
                 return b""
             device = targets[0]
+            alert = device.alert
             if instruction == PING:
-                return status_packet(device.id, 0, XL330_M288_MODEL_NUMBER.to_bytes(2, "little") + b"\x2e")
+                pong = XL330_M288_MODEL_NUMBER.to_bytes(2, "little") + bytes([XL330_FIRMWARE])
+                return status_packet(device.id, alert, pong)
             if instruction == READ and len(params) == 4:
                 addr, length = int.from_bytes(params[:2], "little"), int.from_bytes(params[2:], "little")
                 error, data = device.read(addr, length)
-                return status_packet(device.id, error, data)
+                return status_packet(device.id, alert | error, data)
             if instruction == WRITE and len(params) >= 2:
                 # The reply carries the ID the packet was sent to, even when the write changed it.
                 error = device.write(int.from_bytes(params[:2], "little"), params[2:])
-                return status_packet(motor_id, error)
+                return status_packet(motor_id, alert | error)
             if instruction == REBOOT:
+                device.fault(0)
                 return status_packet(device.id, 0)
-            return status_packet(device.id, ERR_INSTRUCTION)
+            return status_packet(device.id, alert | ERR_INSTRUCTION)
 
     def _answer_broadcast(self, instruction: int, params: bytes) -> bytes:
         devices = sorted(self._listening(), key=lambda d: d.id)
         if instruction == PING:
             pong = XL330_M288_MODEL_NUMBER.to_bytes(2, "little") + bytes([XL330_FIRMWARE])
-            return b"".join(status_packet(d.id, 0, pong) for d in devices)
+            return b"".join(status_packet(d.id, d.alert, pong) for d in devices)
         if instruction == SYNC_READ and len(params) >= 4:
             addr, length = int.from_bytes(params[:2], "little"), int.from_bytes(params[2:4], "little")
             by_id = {d.id: d for d in devices}
@@ -371,7 +406,7 @@ class VirtualDynamixelBus:
             for motor_id in params[4:]:
                 if motor_id in by_id:
                     error, data = by_id[motor_id].read(addr, length)
-                    replies.append(status_packet(motor_id, error, data))
+                    replies.append(status_packet(motor_id, by_id[motor_id].alert | error, data))
             return b"".join(replies)
         if instruction == SYNC_WRITE and len(params) >= 4:
             addr, length = int.from_bytes(params[:2], "little"), int.from_bytes(params[2:4], "little")

@@ -8,6 +8,7 @@ stops depends on the stack between the fingers and nothing else.
 
 import logging
 import math
+import time
 from collections import deque
 from functools import cached_property
 
@@ -41,6 +42,14 @@ OPEN_POSE_RAD = {"left_proximal": -0.9, "left_distal": 1.8, "right_proximal": 0.
 # Which way each proximal joint turns to close (the paper closes from -0.9 toward -0.35 and 0.9 to 0.35).
 CLOSING_SIGN = {"left_proximal": 1.0, "right_proximal": -1.0}
 TICKS_PER_TURN = 4096
+# Hardware_Error_Status bits of the X series (ROBOTIS e-Manual).
+HARDWARE_ERRORS = {
+    1: "input voltage",
+    4: "overheating",
+    8: "motor encoder",
+    16: "electrical shock",
+    32: "overload",
+}
 # A status packet lost to noise (or, in simulation, to a busy CPU) should cost a retry, not the episode.
 BUS_RETRIES = 2
 
@@ -217,8 +226,9 @@ class DenseTactGripper(Robot):
     @check_if_not_connected
     def get_observation(self) -> RobotObservation:
         obs: RobotObservation = {}
-        positions = self.bus.sync_read("Present_Position", num_retry=BUS_RETRIES)
-        currents = self.bus.sync_read("Present_Current", normalize=False, num_retry=BUS_RETRIES)
+        self._check_motor_faults()
+        positions = self._sync_read("Present_Position")
+        currents = self._sync_read("Present_Current", normalize=False)
         obs.update({f"{j}.pos": float(positions[j]) for j in JOINTS})
         obs.update({f"{j}.current": float(currents[j]) for j in JOINTS})
         left, wrench = self.cameras[TACTILE_LEFT].async_read_with_wrench(timeout_ms=1000)
@@ -234,6 +244,40 @@ class DenseTactGripper(Robot):
             obs[name] = self.cameras[name].read_latest()
         self._update_grasp_hold(float(wrench[0]), positions)
         return obs
+
+    def _sync_read(self, data_name: str, normalize: bool = True) -> dict[str, float]:
+        """A sync read that survives a lost or late status packet.
+
+        After a timeout the late reply may still arrive and would be taken for the next read's (the SDK
+        matches replies by ID only; a shorter one makes it fail with IndexError), so the input is flushed
+        before each retry.
+        """
+        for attempt in range(BUS_RETRIES + 1):
+            try:
+                return self.bus.sync_read(data_name, normalize=normalize)
+            except (ConnectionError, IndexError) as e:
+                if attempt == BUS_RETRIES:
+                    raise ConnectionError(
+                        f"Reading {data_name} from the gripper failed {attempt + 1} times ({e}). Check the "
+                        "motors' power and the cable to the OpenRB-150."
+                    ) from e
+                time.sleep(0.01)
+                self.bus.port_handler.ser.reset_input_buffer()
+        raise AssertionError("unreachable")
+
+    def _check_motor_faults(self) -> None:
+        """Stop on a latched motor error: the motor has dropped its torque, so the trial is lost."""
+        errors = self._sync_read("Hardware_Error_Status", normalize=False)
+        faulty = {joint: bits for joint, bits in errors.items() if bits}
+        if faulty:
+            described = "; ".join(
+                f"{j} (ID {MOTOR_IDS[j]}): {', '.join(n for b, n in HARDWARE_ERRORS.items() if bits & b) or bits}"
+                for j, bits in faulty.items()
+            )
+            raise RuntimeError(
+                f"Motor fault, torque is off: {described}. Remove the cause (a jam, a short, the supply), "
+                "power-cycle the gripper and record this episode again; saved episodes are kept."
+            )
 
     def _update_grasp_hold(self, normal_force: float, positions: dict[str, float]) -> None:
         self._normal_forces.append(normal_force)
@@ -262,7 +306,7 @@ class DenseTactGripper(Robot):
                 if joint in goal and (goal[joint] - held) * CLOSING_SIGN[joint] > 0:
                     goal[joint] = held
         if self.config.max_relative_target is not None:
-            present = self.bus.sync_read("Present_Position", num_retry=BUS_RETRIES)
+            present = self._sync_read("Present_Position")
             goal = ensure_safe_goal_position(
                 {j: (g, present[j]) for j, g in goal.items()}, self.config.max_relative_target
             )
@@ -273,7 +317,11 @@ class DenseTactGripper(Robot):
     @check_if_not_connected
     def disconnect(self) -> None:
         try:
-            self.bus.disconnect(self.config.disable_torque_on_disconnect)
+            try:
+                self.bus.disconnect(self.config.disable_torque_on_disconnect)
+            except RuntimeError as e:  # a motor with a latched fault refuses the torque-off write
+                logger.warning(f"Could not turn the torque off cleanly ({e}); closing the port anyway.")
+                self.bus.port_handler.closePort()
             for cam in self.cameras.values():
                 cam.disconnect()
         finally:

@@ -1,0 +1,78 @@
+"""`densetact simulate`: a labelled LeRobotDataset through the real robot stack, reproducible, and
+nothing lost when a motor faults mid-episode."""
+
+import numpy as np
+import pytest
+from lerobot.datasets import LeRobotDataset
+
+from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
+from lerobot_densetact.constants import STATE_FEATURES
+from lerobot_densetact.data.labels import parse_task
+from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
+
+SHORT = DenseTactRubConfig(settle_s=0.5, close_steps=40, rub_periods=1, release_s=0.5)
+
+
+def small(root, seed=0, layers=(0, 2)) -> SimulateConfig:
+    return SimulateConfig(
+        dataset=SimulateDatasetConfig(repo_id="local/sim", root=root, video=False, image_writer_threads=0),
+        layers=list(layers),
+        episodes_per_class=1,
+        seed=seed,
+        width=64,
+        height=48,
+        teleop=SHORT,
+    )
+
+
+def states(root) -> tuple[np.ndarray, np.ndarray]:
+    ds = LeRobotDataset("local/sim", root=root)
+    return np.asarray(ds.hf_dataset["observation.state"]), np.asarray(ds.hf_dataset["episode_index"])
+
+
+def test_one_labelled_episode_per_trial(tmp_path):
+    dataset = simulate(small(tmp_path / "a"))
+    assert dataset.num_episodes == 2 and dataset.fps == 10
+    frames = int(np.ceil(SHORT.trial_s * 10))
+    assert dataset.num_frames == 2 * frames
+    tasks = [parse_task(t) for t in dataset.meta.tasks.index]
+    assert sorted(t.layers for t in tasks) == [0, 2] and {t.material for t in tasks} == {"cloth"}
+    state, episodes = states(tmp_path / "a")
+    fx = STATE_FEATURES.index("tactile_left.fx")
+    for episode in (0, 1):
+        trial = state[episodes == episode]
+        assert abs(trial[0, fx]) < 0.2 and trial[:, fx].max() > 1.0  # starts open, then grasps
+
+
+def test_same_seed_same_dataset_other_seed_other_trials(tmp_path):
+    simulate(small(tmp_path / "a", seed=5, layers=[1]))
+    simulate(small(tmp_path / "b", seed=5, layers=[1]))
+    simulate(small(tmp_path / "c", seed=6, layers=[1]))
+    a, b, c = (states(tmp_path / name)[0] for name in "abc")
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_existing_root_is_not_overwritten_by_default(tmp_path):
+    (tmp_path / "a").mkdir()
+    with pytest.raises(FileExistsError, match="--dataset.overwrite=true"):
+        simulate(small(tmp_path / "a"))
+
+
+def test_a_motor_fault_mid_episode_keeps_the_saved_episodes(tmp_path, monkeypatch):
+    from lerobot_densetact.robots.densetact_gripper import DenseTactGripper
+
+    calls = {"n": 0}
+    original = DenseTactGripper.get_observation
+
+    def get_observation(self):
+        calls["n"] += 1
+        if calls["n"] == int(SHORT.trial_s * 10) + 20:  # 2 s into the second trial
+            self.sim.bus.devices[1].fault(32)  # left_distal overloads
+        return original(self)
+
+    monkeypatch.setattr(DenseTactGripper, "get_observation", get_observation)
+    with pytest.raises(RuntimeError, match=r"left_distal \(ID 2\): overload"):
+        simulate(small(tmp_path / "a"))
+    saved = LeRobotDataset("local/sim", root=tmp_path / "a")
+    assert saved.num_episodes == 1 and saved.num_frames == int(np.ceil(SHORT.trial_s * 10))
