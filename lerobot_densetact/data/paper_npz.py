@@ -1,0 +1,198 @@
+"""Import the paper's published data (Zenodo record 13328677) as a prepared LeRobotDataset.
+
+The release has, per class k (layers), NPZ files:
+
+- ``calibrated_flow_data_{k}_layers.npz`` / ``uncalibrated_flow_data_{k}_layers.npz``: key ``flow_data``,
+  (trials, 2, T, 96, 128) magnitude and angle of the calibrated (our ``tactile_left``) and uncalibrated
+  (``tactile_right``) sensor;
+- ``wrench_data_{k}_layers.npz``: key ``wrench_data``, (trials, T, 6), the calibrated sensor's wrench;
+- ``joint_data_{k}_layers.npz``: key ``joint_data``, (trials, T, 4), the commanded joint positions.
+
+The result has the layout of ``densetact prepare``'s output (flow features, ``observation.state``,
+``action``, the label in the task, ``meta/flow.json``, ``meta/split.json``, train-only ``meta/stats.json``)
+so the classifier trains on it unchanged. The release has no motor currents: the four
+``<joint>.current`` entries of ``observation.state`` are 0 (said in ``meta/flow.json``). The joint
+positions are the commanded ones (what the paper logged), used for both state and action.
+
+NumPy loads each NPZ member whole: importing one class of the cloth data needs a few GB of memory.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_densetact.constants import (
+    CURRENT_FEATURES,
+    FLOW_FEATURES,
+    FLOW_SHAPE,
+    FPS,
+    NUM_CLASSES,
+    POSITION_FEATURES,
+    STATE_FEATURES,
+    TACTILE_LEFT,
+    TACTILE_RIGHT,
+)
+from lerobot_densetact.data.labels import format_task
+from lerobot_densetact.data.prepare import (
+    FLOW_META_PATH,
+    FLOW_NAMES,
+    PrepareError,
+    PrepareResult,
+    _prepare_output,
+    channel_stats,
+    recompress_data_files,
+    train_only_stats,
+)
+from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED, make_split, write_split
+from lerobot_densetact.tactile.flow import FLOW_METHODS
+
+NPZ_FILES = {
+    TACTILE_LEFT: ("calibrated_flow_data_{k}_layers.npz", "flow_data"),
+    TACTILE_RIGHT: ("uncalibrated_flow_data_{k}_layers.npz", "flow_data"),
+    "wrench": ("wrench_data_{k}_layers.npz", "wrench_data"),
+    "joint": ("joint_data_{k}_layers.npz", "joint_data"),
+}
+
+
+def _load(npz_dir: Path, what: str, k: int) -> np.ndarray:
+    name, key = NPZ_FILES[what]
+    path = npz_dir / name.format(k=k)
+    if not path.is_file():
+        raise PrepareError(
+            f"Missing {path}. Download the paper's release (Zenodo record 13328677) and pass the folder that "
+            f"holds its {name.format(k='<k>')} files."
+        )
+    with np.load(path) as data:
+        if key not in data:
+            raise PrepareError(f"{path} has no array {key!r} (it has {list(data.keys())}).")
+        return data[key]
+
+
+def import_paper_npz(
+    npz_dir: str | Path,
+    material: str,
+    repo_id: str,
+    root: str | Path,
+    *,
+    classes: Sequence[int] = tuple(range(NUM_CLASSES)),
+    overwrite: bool = False,
+    split_seed: int = DEFAULT_SPLIT_SEED,
+    fractions: Sequence[float] = DEFAULT_FRACTIONS,
+    compression: str = "zstd",
+    progress: bool = True,
+) -> PrepareResult:
+    """Write the release's trials of ``material`` (``cloth`` or ``paper``) as a prepared dataset at ``root``."""
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.io_utils import write_stats
+    from tqdm.auto import tqdm
+
+    start = time.perf_counter()
+    npz_dir, root = Path(npz_dir).expanduser(), Path(root).expanduser()
+    if not npz_dir.is_dir():
+        raise PrepareError(f"NPZ folder {npz_dir} does not exist: pass the folder of the downloaded release.")
+    format_task(material, 0)  # validates the material name
+    for k in classes:
+        for name, _ in NPZ_FILES.values():
+            if not (npz_dir / name.format(k=k)).is_file():
+                raise PrepareError(
+                    f"Missing {npz_dir / name.format(k=k)}. Download the paper's release (Zenodo record "
+                    f"13328677) and pass the folder that holds its *_{{k}}_layers.npz files."
+                )
+    _prepare_output(npz_dir, root, overwrite)
+    features = {
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (len(STATE_FEATURES),),
+            "names": list(STATE_FEATURES),
+        },
+        "action": {"dtype": "float32", "shape": (len(POSITION_FEATURES),), "names": list(POSITION_FEATURES)},
+        **{
+            key: {"dtype": "float32", "shape": tuple(FLOW_SHAPE), "names": list(FLOW_NAMES)}
+            for key in FLOW_FEATURES.values()
+        },
+    }
+    out = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=features, root=root, use_videos=False)
+    labels: list[int] = []
+    flow_stats: dict[int, dict] = {}
+    total_frames = 0
+    try:
+        for k in classes:
+            flows = {s: _load(npz_dir, s, k) for s in (TACTILE_LEFT, TACTILE_RIGHT)}
+            wrench, joint = _load(npz_dir, "wrench", k), _load(npz_dir, "joint", k)
+            n, t_len = joint.shape[:2]
+            for s, arr in flows.items():
+                if (
+                    arr.shape[0] != n
+                    or arr.shape[1] != 2
+                    or arr.shape[3:] != FLOW_SHAPE[1:]
+                    or arr.shape[2] != t_len
+                ):
+                    raise PrepareError(
+                        f"{s} flow of class {k} has shape {arr.shape}, expected ({n}, 2, {t_len}, 96, 128)."
+                    )
+            if wrench.shape[:2] != (n, t_len):
+                raise PrepareError(
+                    f"wrench of class {k} has shape {wrench.shape}, expected ({n}, {t_len}, 6)."
+                )
+            task = format_task(material, int(k))
+            for trial in tqdm(range(n), desc=f"{material} {k} layers", disable=not progress):
+                ep = len(labels)
+                episode = {
+                    FLOW_FEATURES[s]: np.ascontiguousarray(
+                        np.moveaxis(flows[s][trial], 1, 0), dtype=np.float32
+                    )
+                    for s in flows
+                }
+                for t in range(t_len):
+                    pos = np.asarray(joint[trial, t], dtype=np.float32)
+                    state = np.concatenate(
+                        [
+                            pos,
+                            np.zeros(len(CURRENT_FEATURES), np.float32),
+                            wrench[trial, t].astype(np.float32),
+                        ]
+                    )
+                    frame = {"observation.state": state, "action": pos, "task": task}
+                    frame.update({key: value[t] for key, value in episode.items()})
+                    out.add_frame(frame)
+                out.save_episode()
+                flow_stats[ep] = {key: channel_stats(value) for key, value in episode.items()}
+                labels.append(int(k))
+                total_frames += t_len
+            del flows, wrench, joint
+    except BaseException:
+        out.finalize()
+        import shutil
+
+        shutil.rmtree(root, ignore_errors=True)
+        raise
+    out.finalize()
+    recompress_data_files(root, compression)
+    split = make_split(labels, seed=split_seed, fractions=fractions)
+    write_split(root, split)
+    write_stats(train_only_stats(root, split["train"], flow_stats), root)
+    meta = {
+        **FLOW_METHODS["farneback"].to_metadata(),
+        "method": "paper_release",
+        "description": "Flow as published by the paper's authors (Zenodo record 13328677), computed with their "
+        "Farnebäck pipeline (the parameters below); pooling as in their release, which may differ from "
+        "densetact prepare's vector pooling.",
+        "pooling": "as released by the authors",
+        "features": dict(FLOW_FEATURES),
+        "source": {"npz_dir": str(npz_dir.resolve()), "material": material, "classes": list(classes)},
+        "missing": {"observation.state": list(CURRENT_FEATURES), "value": 0.0},
+        "joints": "commanded positions (what the paper logged), in observation.state and action",
+        "parquet_compression": compression,
+        "stats": "meta/stats.json is computed from the train episodes of meta/split.json only; flow stats "
+        "are per channel (shape (2, 1, 1))",
+        "seconds": round(time.perf_counter() - start, 2),
+    }
+    (root / FLOW_META_PATH).write_text(json.dumps(meta, indent=2) + "\n")
+    return PrepareResult(
+        root, repo_id, len(labels), total_frames, "paper_release", split, time.perf_counter() - start
+    )

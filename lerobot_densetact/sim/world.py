@@ -1,0 +1,482 @@
+"""The simulated gripper: four current-controlled XL330 joints, two DenseTact gels and the sheet stack.
+
+Mechanics, stepped at ``physics_hz`` (1 kHz by default):
+
+* each joint is a rigid body (motor rotor inertia reflected through the gearbox) driven by the motor's
+  position PID in current units, saturated at the current limit, times the torque constant;
+* the two fingers are planar two-link chains (the right one the mirror image of the left one) ending in
+  hemispherical gels; their normal contact is Hertzian (two spheres) in series with the compression of the
+  layers, so the contact radius grows with the normal force;
+* tangentially the contact is the series chain gel | layer 1 | ... | layer n | gel: the gels' local
+  (Mindlin) and whole-dome shear compliance and each layer's shear compliance carry one common force,
+  limited by static and kinetic Coulomb friction at every interface. The interface with the lowest
+  static limit slips first. If the drive is fast (relative speed above ``STICK_SLIP_VELOCITY``) it then
+  slides steadily at its kinetic level until the drive slows or reverses; if slow, the force falls below
+  the kinetic level by ``SLIP_OVERSHOOT`` of the static-kinetic gap and the chain sticks again, so a slow
+  drive (around each reversal of the rub) gives stick-slip. The transmitted shear saturates at the
+  weakest interface.
+
+The chain is quasi-static (massless: the sheets weigh grams against stiffnesses of kN/m, so they settle
+within a tick); the joints are dynamic. The hot loop is plain Python on floats: for four joints it is
+faster than numpy on tiny arrays.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .materials import (
+    GEL,
+    GEOMETRY,
+    MATERIALS,
+    MAX_LAYERS,
+    MOTOR,
+    SLIP_OVERSHOOT,
+    STICK_SLIP_VELOCITY,
+    Material,
+    Stack,
+    TrialParams,
+    hertz_constant,
+    sample_params,
+)
+from .motor import (
+    MODE_CURRENT,
+    MODE_CURRENT_POSITION,
+    MODE_EXTENDED_POSITION,
+    MODE_POSITION,
+    RAD_PER_TICK,
+    SimMotor,
+)
+from .render import SensorRenderer
+
+OPEN_POSE_RAD: tuple[float, float, float, float] = (-0.9, 1.8, 0.9, -1.8)
+CLOSE_TARGET_RAD: tuple[float, float, float, float] = (-0.35, 1.8, 0.35, -1.8)
+SIDES: tuple[str, str] = ("left", "right")
+
+_RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
+
+
+def check_material(material: str | Material) -> Material:
+    """The :class:`Material` named ``material`` (a :class:`Material` itself passes through)."""
+    if isinstance(material, Material):
+        return material
+    if not isinstance(material, str) or material not in MATERIALS:
+        raise ValueError(f"unknown material {material!r}; allowed: {sorted(MATERIALS)}")
+    return MATERIALS[material]
+
+
+def check_layers(layers: int) -> None:
+    if isinstance(layers, bool) or not isinstance(layers, int | np.integer) or not 0 <= layers <= MAX_LAYERS:
+        raise ValueError(f"layers must be an integer from 0 to {MAX_LAYERS}, got {layers!r}")
+
+
+def check_positive(name: str, value: float, minimum: float = 0.0) -> None:
+    ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or value <= 0 or value < minimum:
+        limit = f">= {minimum:g}" if minimum > 0 else "> 0"
+        raise ValueError(f"{name} must be a finite number {limit}, got {value!r}")
+
+
+def check_resolution(width: int, height: int) -> None:
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 16:
+            raise ValueError(f"{name} must be an integer >= 16 pixels (default 1024x768), got {v!r}")
+
+
+class World:
+    """The gripper, its gels and a stack of ``layers`` sheets of ``material``; see the module docstring.
+
+    At construction the gripper is assembled with torque off, resting in the open pose
+    [-0.9, 1.8, 0.9, -1.8] rad, the control tables at factory values and the stack between the (not
+    touching) fingertips. ``seed`` draws the trial's physical variation (:func:`sample_params`).
+    """
+
+    def __init__(
+        self,
+        material: str | Material = "cloth",
+        layers: int = 1,
+        seed: int = 0,
+        width: int = 1024,
+        height: int = 768,
+        physics_hz: float = 1000.0,
+        *,
+        compression: str = "fast",
+    ) -> None:
+        mat = check_material(material)
+        check_layers(layers)
+        check_resolution(width, height)
+        check_positive("physics_hz", physics_hz, 1000.0)
+        self.material = mat
+        self.seed = int(seed)
+        self.width, self.height = int(width), int(height)
+        self.physics_hz = float(physics_hz)
+        self.dt = 1.0 / self.physics_hz
+        self.params: TrialParams = sample_params(self.seed)
+        self.stack = Stack(self.material, int(layers), self.params)
+        self.motors: tuple[SimMotor, SimMotor, SimMotor, SimMotor] = tuple(
+            SimMotor(i + 1, a) for i, a in enumerate(OPEN_POSE_RAD)
+        )  # type: ignore[assignment]
+        self._ticks = 0
+        self._requested_s = 0.0
+        # Contact state.
+        self._elastic_m = 0.0  # tangential elastic displacement stored in the chain
+        self._sliding = 0  # 0 stuck, +1/-1 sliding steadily at the weakest interface
+        self._shear_n = 0.0  # common shear force of the chain (on the right gel, along the tangent)
+        self._normal_n = 0.0
+        self._overlap_m = 0.0
+        self.slip_events = 0
+        e_l = GEL.youngs_pa * self.params.gel_modulus_scale[0]
+        e_r = GEL.youngs_pa * self.params.gel_modulus_scale[1]
+        self._gel_e = (e_l, e_r)
+        self._gel_g = tuple(e / (2.0 * (1.0 + GEL.poisson)) for e in self._gel_e)
+        self._build_tables()
+        self._kin = self._kinematics()
+        self._renderers: dict[str, SensorRenderer] = {}
+        self._compression = compression
+        SensorRenderer.check_compression(compression)
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def time_s(self) -> float:
+        return self._ticks / self.physics_hz
+
+    @property
+    def layers(self) -> int:
+        return self.stack.layers
+
+    @property
+    def joint_angles(self) -> np.ndarray:
+        """True joint angles (rad), motors 1..4."""
+        return np.array([m.angle_rad for m in self.motors])
+
+    @property
+    def normal_force(self) -> float:
+        return self._normal_n
+
+    @property
+    def shear_force(self) -> float:
+        """The force the chain transmits tangentially (N, signed)."""
+        return self._shear_n
+
+    def step(self, dt_s: float) -> None:
+        """Advance by ``dt_s`` seconds in whole physics ticks; the remainder carries to the next call."""
+        if not math.isfinite(dt_s) or dt_s < 0:
+            raise ValueError(f"dt_s must be a finite number >= 0, got {dt_s!r}")
+        self._requested_s += dt_s
+        target = int(math.floor(self._requested_s * self.physics_hz + 1e-6))
+        n = target - self._ticks
+        if n > 0:
+            self._run(n)
+
+    def remove_layer(self) -> None:
+        """Pull one sheet out of the stack now; the remaining chain re-forms unloaded in shear."""
+        if self.stack.layers == 0:
+            raise ValueError("there is no layer left to remove (layers is 0)")
+        self.stack.layers -= 1
+        self.stack.rebuild()
+        self._elastic_m = 0.0
+        self._sliding = 0
+        self._shear_n = 0.0
+        self._build_tables()
+
+    def wrench(self, side: str) -> np.ndarray:
+        """True wrench (6,) [fx, fy, fz, tx, ty, tz] the fingertip applies to the stack, in its sensor frame.
+
+        Sensor frame: x along the dome's axis, out of the sensor (fx >= 0 when pressing); y in the finger's
+        plane; z = x cross y (out of the plane, the joints' axis). Moments about the dome's centre, N m.
+        """
+        i = self._side_index(side)
+        k = self._kin
+        f = k["f"][i]  # force on this finger from the contact (world, planar)
+        d, ey = k["d"][i], k["ey"][i]
+        fx = -(f[0] * d[0] + f[1] * d[1])
+        fy = -(f[0] * ey[0] + f[1] * ey[1])
+        r = k["r"][i]  # contact point relative to the dome centre (world, planar)
+        rx = r[0] * d[0] + r[1] * d[1]
+        ry = r[0] * ey[0] + r[1] * ey[1]
+        rz = self.params.placement_m[i]
+        # moment r x F with F = (fx, fy, 0)
+        return np.array([fx, fy, 0.0, -rz * fy, rz * fx, rx * fy - ry * fx], dtype=np.float64)
+
+    def contact_state(self, side: str) -> dict:
+        """What the renderer needs about one gel: force, spot size, indentation, spot position, shear."""
+        i = self._side_index(side)
+        k = self._kin
+        row = self._lookup(self._overlap_m)
+        n_force, a, dg, _c, cl_l, cd_l, cl_r, cd_r = row
+        share = (1.0 / self._gel_e[i]) / (1.0 / self._gel_e[0] + 1.0 / self._gel_e[1])
+        d, ey, nrm = k["d"][i], k["ey"][i], k["n_out"][i]
+        theta = math.atan2(nrm[0] * ey[0] + nrm[1] * ey[1], nrm[0] * d[0] + nrm[1] * d[1])
+        f = k["f"][i]
+        t = k["t"]
+        f_t = f[0] * t[0] + f[1] * t[1]
+        along = t[0] * ey[0] + t[1] * ey[1]
+        c_loc, c_dome = (cl_l, cd_l) if i == 0 else (cl_r, cd_r)
+        return {
+            "normal_n": n_force if self._overlap_m > 0 else 0.0,
+            "radius_m": a if self._overlap_m > 0 else 0.0,
+            "indent_m": dg * share if self._overlap_m > 0 else 0.0,
+            "theta_rad": theta,
+            "offset_m": self.params.placement_m[i],
+            "shear_local_m": f_t * along * c_loc if self._overlap_m > 0 else 0.0,
+            "shear_dome_m": f_t * along * c_dome if self._overlap_m > 0 else 0.0,
+        }
+
+    def render(self, side: str) -> np.ndarray:
+        """(height, width, 3) uint8 RGB image of one fingertip's camera in the current state."""
+        i = self._side_index(side)
+        r = self._renderers.get(side)
+        if r is None:
+            r = SensorRenderer(side, self.width, self.height, self.params, i, compression=self._compression)
+            self._renderers[side] = r
+        return r.render(self.contact_state(side))
+
+    # ------------------------------------------------------------------ internals
+    @staticmethod
+    def _side_index(side: str) -> int:
+        if side == "left":
+            return 0
+        if side == "right":
+            return 1
+        raise ValueError(f"side must be one of {list(SIDES)}, got {side!r}")
+
+    def _build_tables(self) -> None:
+        """Tabulate, over the total overlap, the normal force and the chain's compliances."""
+        e_l, e_r = self._gel_e
+        g_l, g_r = self._gel_g
+        c, r_eff = hertz_constant(e_l, e_r, GEL.poisson, GEL.radius_m, GEL.radius_m)
+        n_grid = 30.0 * np.linspace(0.0, 1.0, 1200) ** 2  # far beyond what 4 XL330s can press
+        dg = (n_grid / c) ** (2.0 / 3.0)
+        a = np.sqrt(r_eff * dg)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            p = np.where(a > 0, n_grid / (np.pi * np.maximum(a, 1e-9) ** 2), 0.0)
+        comp = np.array([self.stack.compression(float(v)) for v in p])
+        total = dg + comp
+        self._d_max = float(total[-1])
+        self._d_step = self._d_max / 3999.0
+        d_grid = np.linspace(0.0, self._d_max, 4000)
+        n_d = np.interp(d_grid, total, n_grid)
+        dg_d = np.interp(d_grid, total, dg)
+        a_d = np.sqrt(r_eff * dg_d)
+        cl_l = np.array([GEL.local_shear_compliance(g_l, v) for v in a_d])
+        cd_l = np.array([GEL.dome_shear_compliance(g_l, v) for v in a_d])
+        cl_r = np.array([GEL.local_shear_compliance(g_r, v) for v in a_d])
+        cd_r = np.array([GEL.dome_shear_compliance(g_r, v) for v in a_d])
+        c_layers = np.array([self.stack.shear_compliance(float(np.pi * v * v)) for v in a_d])
+        c_tot = cl_l + cd_l + cl_r + cd_r + c_layers
+        self._table = np.stack([n_d, a_d, dg_d, c_tot, cl_l, cd_l, cl_r, cd_r], axis=1)
+        self._tab_n = n_d.tolist()
+        self._tab_c = c_tot.tolist()
+        # the layers' uncompressed thickness sets where contact begins
+        self._h0 = self.stack.thickness_m
+        weak = self.stack.weakest()
+        self._weak = weak
+        self._mu_s = weak.mu_s
+        self._mu_k = weak.mu_k
+        self._mu_after = weak.mu_k - SLIP_OVERSHOOT * (weak.mu_s - weak.mu_k)
+
+    def _lookup(self, overlap: float) -> tuple[float, ...]:
+        if overlap <= 0.0:
+            return tuple(float(v) for v in self._table[0])
+        x = min(overlap, self._d_max) / self._d_step
+        i = min(int(x), 3998)
+        w = x - i
+        return tuple(float(v) for v in (1 - w) * self._table[i] + w * self._table[i + 1])
+
+    def _kinematics(self) -> dict:
+        """Geometry of the current pose and the contact forces (for wrench/render; not the hot loop)."""
+        q = [m.angle_rad for m in self.motors]
+        g = GEOMETRY
+        rr = GEL.radius_m
+        out: dict = {"d": [], "ey": [], "r": [], "f": [], "n_out": []}
+        centres, o2s, dirs = [], [], []
+        for side, (a1, a2) in enumerate(((q[0], q[1]), (-q[2], -q[3]))):
+            # finger frame: x towards the other finger; the left finger's frame is the world's, the right
+            # one's is mirrored (x -> -x) with its angles negated
+            o2 = (-g.half_base_m + g.proximal_m * math.sin(a1), g.proximal_m * math.cos(a1))
+            b2 = a1 + a2
+            dvec = (math.sin(b2), math.cos(b2))
+            cen = (o2[0] + (g.distal_m - rr) * dvec[0], o2[1] + (g.distal_m - rr) * dvec[1])
+            if side == 1:
+                o2 = (-o2[0], o2[1])
+                dvec = (-dvec[0], dvec[1])
+                cen = (-cen[0], cen[1])
+            centres.append(cen)
+            o2s.append(o2)
+            dirs.append(dvec)
+        dx, dy = centres[1][0] - centres[0][0], centres[1][1] - centres[0][1]
+        dist = math.hypot(dx, dy)
+        n = (dx / dist, dy / dist)
+        t = (-n[1], n[0])
+        nf, f_sh = self._normal_n, self._shear_n
+        forces = [
+            (-nf * n[0] - f_sh * t[0], -nf * n[1] - f_sh * t[1]),
+            (nf * n[0] + f_sh * t[0], nf * n[1] + f_sh * t[1]),
+        ]
+        for i in range(2):
+            d = dirs[i]
+            out["d"].append(d)
+            out["ey"].append((-d[1], d[0]))
+            sgn = 1.0 if i == 0 else -1.0
+            nrm = (sgn * n[0], sgn * n[1])  # from this dome's centre towards the contact
+            out["n_out"].append(nrm)
+            out["r"].append((nrm[0] * rr, nrm[1] * rr))
+            out["f"].append(forces[i])
+        out["t"] = t
+        return out
+
+    def _run(self, n_ticks: int) -> None:
+        """The hot loop: ``n_ticks`` physics ticks."""
+        dt = self.dt
+        g = GEOMETRY
+        b = g.half_base_m
+        l1 = g.proximal_m
+        rr = GEL.radius_m
+        l2c = g.distal_m - rr
+        two_r_h = 2.0 * rr + self._h0
+        kt = MOTOR.torque_constant_nm_per_a / 1000.0  # N m per mA
+        visc, coul, v0 = MOTOR.viscous_nm_s, MOTOR.coulomb_nm, MOTOR.coulomb_vel
+        inertia = (MOTOR.inertia_proximal, MOTOR.inertia_distal, MOTOR.inertia_proximal, MOTOR.inertia_distal)
+        motors = self.motors
+        tab_n, tab_c = self._tab_n, self._tab_c
+        d_step, d_max = self._d_step, self._d_max
+        mu_s, mu_after, mu_k = self._mu_s, self._mu_after, self._mu_k
+        v_stick = STICK_SLIP_VELOCITY
+        sliding = self._sliding
+        weak = self._weak
+        elastic = self._elastic_m
+        sin, cos, sqrt, tanh = math.sin, math.cos, math.sqrt, math.tanh
+        inv_tick = 1.0 / RAD_PER_TICK
+        q = [m.angle_rad for m in motors]
+        qd = [m.velocity_rad_s for m in motors]
+        integ = [m.integral_ma for m in motors]
+        cur = [0.0, 0.0, 0.0, 0.0]
+        nf = f_sh = overlap = 0.0
+        slips = 0
+        tau_c = [0.0, 0.0, 0.0, 0.0]
+        for _ in range(n_ticks):
+            # ---- kinematics (left in world frame, right in its mirrored frame)
+            a1, a2 = q[0], q[1]
+            m1, m2 = -q[2], -q[3]
+            s1, c1 = sin(a1), cos(a1)
+            s2, c2 = sin(a1 + a2), cos(a1 + a2)
+            o2lx, o2ly = -b + l1 * s1, l1 * c1
+            clx, cly = o2lx + l2c * s2, o2ly + l2c * c2
+            t1, u1 = sin(m1), cos(m1)
+            t2, u2 = sin(m1 + m2), cos(m1 + m2)
+            o2rx_m, o2ry = -b + l1 * t1, l1 * u1
+            crx_m, cry = o2rx_m + l2c * t2, o2ry + l2c * u2
+            crx = -crx_m
+            dx, dy = crx - clx, cry - cly
+            dist = sqrt(dx * dx + dy * dy)
+            nx, ny = dx / dist, dy / dist
+            overlap = two_r_h - dist
+            if overlap > 0.0:
+                x = (overlap if overlap < d_max else d_max) / d_step
+                i = int(x)
+                if i > 3998:
+                    i = 3998
+                w = x - i
+                nf = tab_n[i] + w * (tab_n[i + 1] - tab_n[i])
+                comp = tab_c[i] + w * (tab_c[i + 1] - tab_c[i])
+                # contact points (material points of each gel at the contact)
+                plx, ply = clx + nx * rr, cly + ny * rr
+                prx, pry = crx - nx * rr, cry - ny * rr
+                # material velocity of the left contact point: qd1 rot(P-O1) + qd2 rot(P-O2), rot(x,y)=(y,-x)
+                vlx = qd[0] * ply + qd[1] * (ply - o2ly)
+                vly = -qd[0] * (plx + b) - qd[1] * (plx - o2lx)
+                # right: mirrored frame, angles m = -q
+                pmx = -prx
+                vmx = -qd[2] * pry - qd[3] * (pry - o2ry)
+                vmy = qd[2] * (pmx + b) + qd[3] * (pmx - o2rx_m)
+                vrx, vry = -vmx, vmy
+                tx, ty = -ny, nx
+                v_rel = (vlx - vrx) * tx + (vly - vry) * ty
+                elastic += v_rel * dt
+                if sliding != 0:
+                    # sliding at the kinetic level while the drive keeps pushing the same way fast enough
+                    if v_rel * sliding > v_stick:
+                        f_sh = sliding * mu_k * nf
+                        elastic = f_sh * comp
+                    else:
+                        sliding = 0
+                        f_sh = elastic / comp
+                else:
+                    f_sh = elastic / comp
+                    lim = mu_s * nf
+                    if f_sh > lim or f_sh < -lim:
+                        slips += 1
+                        sgn = 1.0 if f_sh > 0 else -1.0
+                        if v_rel * sgn > v_stick:
+                            sliding = int(sgn)  # breakaway into steady sliding
+                            f_sh = sgn * mu_k * nf
+                        else:
+                            f_sh = sgn * mu_after * nf  # slow drive: slip, overshoot, stick again
+                        elastic = f_sh * comp
+                # forces on the left finger: -N n - F t ; on the right: +N n + F t
+                flx, fly = -nf * nx - f_sh * tx, -nf * ny - f_sh * ty
+                tau_c[0] = flx * ply - fly * (plx + b)
+                tau_c[1] = flx * (ply - o2ly) - fly * (plx - o2lx)
+                fmx, fmy = -(nf * nx + f_sh * tx), nf * ny + f_sh * ty
+                tau_c[2] = -(fmx * pry - fmy * (pmx + b))
+                tau_c[3] = -(fmx * (pry - o2ry) - fmy * (pmx - o2rx_m))
+            else:
+                nf = f_sh = 0.0
+                elastic = 0.0
+                sliding = 0
+                tau_c[0] = tau_c[1] = tau_c[2] = tau_c[3] = 0.0
+            # ---- motors and joint dynamics
+            for j in range(4):
+                m = motors[j]
+                tau = tau_c[j]
+                if m.torque_enabled:
+                    mode = m.operating_mode
+                    if mode in (MODE_CURRENT_POSITION, MODE_POSITION, MODE_EXTENDED_POSITION):
+                        present = int(round(q[j] * inv_tick))  # ticks relative to 2048
+                        err = (m.goal_position - 2048) - present
+                        integ[j] += m.position_i_gain / 65536.0 * err
+                        i_cmd = (
+                            m.position_p_gain / 128.0 * err
+                            + integ[j]
+                            - m.position_d_gain / 16.0 * qd[j] * _RPM_PER_RAD_S
+                        )
+                        lim_ma = m.current_limit
+                        if mode == MODE_CURRENT_POSITION and m.goal_current < lim_ma:
+                            lim_ma = m.goal_current
+                        lim_ma = abs(lim_ma)
+                    elif mode == MODE_CURRENT:
+                        i_cmd = float(m.goal_current)
+                        lim_ma = abs(m.current_limit)
+                    else:
+                        i_cmd = 0.0
+                        lim_ma = 0.0
+                    if i_cmd > lim_ma:
+                        i_cmd = lim_ma
+                    elif i_cmd < -lim_ma:
+                        i_cmd = -lim_ma
+                    tau += kt * i_cmd
+                else:
+                    i_cmd = 0.0
+                    integ[j] = 0.0
+                cur[j] = i_cmd
+                v = qd[j]
+                tau -= visc * v + coul * tanh(v / v0)
+                v += tau / inertia[j] * dt
+                qd[j] = v
+                q[j] += v * dt
+        for j, m in enumerate(motors):
+            m.angle_rad = q[j]
+            m.velocity_rad_s = qd[j]
+            m.integral_ma = integ[j]
+            m.current_ma = cur[j]
+        self._elastic_m = elastic
+        self._sliding = sliding
+        self._shear_n = f_sh
+        self._normal_n = nf
+        self._overlap_m = overlap
+        self.slip_events += slips
+        weak.slips += slips
+        self._ticks += n_ticks
+        self._kin = self._kinematics()

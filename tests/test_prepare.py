@@ -1,0 +1,222 @@
+"""`densetact prepare` on a small recorded dataset: features, flow, metadata, split, train-only stats, errors."""
+
+import json
+
+import numpy as np
+import pytest
+from dataset_factory import IMAGE_KEYS, make_recorded_dataset, sensor_frames
+
+from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, STATE_FEATURES
+from lerobot_densetact.data.labels import format_task, parse_task
+from lerobot_densetact.data.prepare import PrepareError, load_flow_metadata, prepare_dataset
+from lerobot_densetact.data.split import load_split
+from lerobot_densetact.tactile.flow import flow_sequence
+
+FRAMES = 10
+METHOD = "farneback_quarter"  # fast; the faithful method is exercised in test_flow.py
+LABELS = [("cloth", k) for _ in range(3) for k in range(4)]  # 3 episodes per class
+
+
+@pytest.fixture(scope="module")
+def prepared(tmp_path_factory):
+    base = tmp_path_factory.mktemp("prepare")
+    recorded = make_recorded_dataset(base / "rec", labels=LABELS, frames=FRAMES)
+    result = prepare_dataset("local/rec", recorded, method=METHOD, num_workers=2, progress=False)
+    return recorded, result
+
+
+def _read(root, repo_id="local/rec_flow", **kwargs):
+    from lerobot.datasets import LeRobotDataset
+
+    return LeRobotDataset(repo_id, root=root, **kwargs)
+
+
+def test_default_output_and_features(prepared):
+    recorded, result = prepared
+    assert result.root == recorded.parent / "rec_flow" and result.repo_id == "local/rec_flow"
+    ds = _read(result.root)
+    assert ds.fps == 10 and ds.num_episodes == len(LABELS) and ds.num_frames == len(LABELS) * FRAMES
+    assert not ds.meta.video_keys and not (result.root / "videos").exists()
+    for key in FLOW_FEATURES.values():
+        assert ds.features[key]["dtype"] == "float32" and tuple(ds.features[key]["shape"]) == FLOW_SHAPE
+    assert ds.features["observation.state"]["names"] == list(STATE_FEATURES)
+    assert not any(k.startswith("observation.images") for k in ds.features)
+
+
+def test_flow_values_state_and_tasks(prepared):
+    recorded, result = prepared
+    src, ds = _read(recorded, "local/rec"), _read(result.root)
+    for ep in (0, 5):
+        start = ds.meta.episodes[ep]["dataset_from_index"]
+        first, later = ds[start], ds[start + 1]
+        for key in FLOW_FEATURES.values():
+            assert first[key].shape == FLOW_SHAPE and not first[key].any()  # frame 0: zero flow
+            assert later[key][0].mean() > 0.5  # the texture moves
+        assert first["task"] == src.meta.episodes[ep]["tasks"][0]
+        assert parse_task(first["task"]).layers == LABELS[ep][1]
+        src_start = src.meta.episodes[ep]["dataset_from_index"]
+        assert np.array_equal(
+            later["observation.state"].numpy(), src.hf_dataset[src_start + 1]["observation.state"].numpy()
+        )
+        assert np.array_equal(later["action"].numpy(), src.hf_dataset[src_start + 1]["action"].numpy())
+
+
+def test_flow_from_the_video_matches_flow_from_the_raw_frames(prepared):
+    _, result = prepared
+    ds = _read(result.root)
+    ep = 2  # left sensor: amplitude 1 + 0.5 * layers
+    raw, _ = sensor_frames(FRAMES, amplitude_px=1.0 + 0.5 * LABELS[ep][1], seed=2 * ep)
+    from_raw = flow_sequence(raw, METHOD)[:, 0]
+    start = ds.meta.episodes[ep]["dataset_from_index"]
+    from_video = np.stack([ds[start + t][FLOW_FEATURES["tactile_left"]][0].numpy() for t in range(FRAMES)])
+    assert np.abs(from_video - from_raw).mean() < 0.25 * from_raw.mean()
+
+
+def test_metadata_records_the_method(prepared):
+    _, result = prepared
+    meta = load_flow_metadata(result.root)
+    assert meta["method"] == METHOD and meta["algorithm"] == "farneback"
+    assert meta["compute_size"] == [256, 192] and meta["pool_factor"] == 2
+    assert meta["params"]["winsize"] == 8 and meta["reference_size"] == [1024, 768]
+    assert "1024x768" in meta["units"] and meta["source"]["frame_size"]["tactile_left"] == [[128, 96]]
+
+
+def test_split_is_written_and_stratified(prepared):
+    _, result = prepared
+    split = load_split(result.root)
+    assert split == result.split
+    for cls in range(4):
+        parts = split["by_class"][str(cls)]
+        assert [len(parts[k]) for k in ("train", "val", "test")] == [1, 1, 1]
+        assert all(LABELS[ep][1] == cls for k in ("train", "val", "test") for ep in parts[k])
+
+
+def test_stats_come_from_train_episodes_only(prepared):
+    _, result = prepared
+    ds = _read(result.root)
+    train = load_split(result.root)["train"]
+    stats = json.loads((result.root / "meta" / "stats.json").read_text())
+    data = ds.hf_dataset.with_format("numpy")
+    episodes = np.asarray(data["episode_index"])
+    state = np.stack(data["observation.state"])
+    in_train = np.isin(episodes, train)
+    np.testing.assert_allclose(stats["observation.state"]["mean"], state[in_train].mean(0), rtol=1e-5)
+    assert not np.allclose(stats["observation.state"]["mean"], state.mean(0))  # all episodes differ
+    flow = np.stack(data[FLOW_FEATURES["tactile_left"]])[in_train]
+    flow_mean = np.asarray(stats[FLOW_FEATURES["tactile_left"]]["mean"])
+    assert flow_mean.shape == (2, 1, 1)  # per channel: magnitude, angle
+    np.testing.assert_allclose(flow_mean[:, 0, 0], flow.mean(axis=(0, 2, 3)), rtol=1e-4)
+    assert stats["observation.state"]["count"] == [in_train.sum()]
+
+
+def test_existing_output_is_refused_then_overwritten(prepared, tmp_path):
+    recorded, result = prepared
+    with pytest.raises(PrepareError, match="--overwrite=true"):
+        prepare_dataset("local/rec", recorded, method=METHOD, num_workers=1, progress=False)
+    out = tmp_path / "again"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(PrepareError, match="not a LeRobot dataset"):  # never delete a foreign folder
+        prepare_dataset("local/rec", recorded, output_root=out, overwrite=True, method=METHOD, num_workers=1)
+    assert (out / "notes.txt").exists()
+
+
+def test_missing_root_and_unknown_method(tmp_path):
+    with pytest.raises(PrepareError, match="does not exist.*--dataset.root"):
+        prepare_dataset("local/nothing", tmp_path / "nothing")
+    with pytest.raises(PrepareError, match="farneback_half"):
+        prepare_dataset("local/nothing", tmp_path / "nothing", method="optical_magic")
+
+
+def test_dataset_without_tactile_cameras_lists_its_features(tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    features = {"observation.state": {"dtype": "float32", "shape": (3,), "names": ["a", "b", "c"]}}
+    ds = LeRobotDataset.create(
+        "local/plain", fps=10, root=tmp_path / "plain", features=features, use_videos=False
+    )
+    for _ in range(2):
+        ds.add_frame({"observation.state": np.zeros(3, np.float32), "task": format_task("cloth", 1)})
+    ds.save_episode()
+    ds.finalize()
+    with pytest.raises(PrepareError) as info:
+        prepare_dataset("local/plain", tmp_path / "plain")
+    assert "observation.images.tactile_left" in str(info.value) and "observation.state" in str(info.value)
+
+
+def test_bad_task_names_episode_and_format_and_image_datasets_work(tmp_path):
+    rec = make_recorded_dataset(
+        tmp_path / "img",
+        labels=[("cloth", 0), ("cloth", 1)],
+        frames=3,
+        video=False,
+        task_override={1: "two layers"},
+    )
+    with pytest.raises(PrepareError) as info:
+        prepare_dataset("local/img", rec, num_workers=1, progress=False)
+    assert "episode 1" in str(info.value) and repr(format_task("cloth", 2)) in str(info.value)
+    assert not (tmp_path / "img_flow").exists()
+    ok = make_recorded_dataset(tmp_path / "img2", labels=[("paper", 0), ("paper", 3)], frames=3, video=False)
+    result = prepare_dataset("local/img2", ok, method=METHOD, num_workers=1, progress=False)
+    ds = _read(result.root, "local/img2_flow")
+    assert ds.num_frames == 6 and ds[1][FLOW_FEATURES["tactile_right"]][0].mean() > 0.3
+
+
+def test_cli_reports_errors_with_the_fix(tmp_path, capsys):
+    from lerobot_densetact.cli.prepare import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["--dataset.repo_id=local/x", f"--dataset.root={tmp_path / 'x'}"])
+    assert "does not exist" in str(info.value.code)
+    with pytest.raises(SystemExit) as info:
+        main(["--dataset.repo_id=local/x", "--method=nope"])
+    assert "farneback" in str(info.value.code)
+
+
+def test_image_keys_match_the_contract():
+    assert IMAGE_KEYS == {
+        "tactile_left": "observation.images.tactile_left",
+        "tactile_right": "observation.images.tactile_right",
+    }
+
+
+def test_data_files_are_zstd_and_the_fast_reader_returns_the_same_windows(prepared):
+    import pyarrow.parquet as pq
+    import torch
+
+    from lerobot_densetact.data.prepare import use_fast_reader
+
+    _, result = prepared
+    files = sorted((result.root / "data").glob("*/*.parquet"))
+    meta = pq.ParquetFile(files[0]).metadata
+    assert meta.row_group(0).column(0).compression == "ZSTD"
+    assert meta.num_row_groups == len(LABELS)  # one row group per episode, as LeRobot writes them
+    keys = [*FLOW_FEATURES.values(), "observation.state", "action"]
+    deltas = [-(4 - i) / 10 for i in range(5)]
+    slow = _read(result.root, delta_timestamps={k: deltas for k in keys})
+    fast = _read(result.root, delta_timestamps={k: deltas for k in keys})
+    use_fast_reader(fast)
+    for idx in (0, 13):
+        a, b = slow[idx], fast[idx]
+        assert sorted(a) == sorted(b)
+        for key, value in a.items():
+            if isinstance(value, torch.Tensor):
+                assert value.dtype == b[key].dtype and torch.equal(value, b[key]), key
+            else:
+                assert value == b[key], key
+    assert b[FLOW_FEATURES["tactile_left"]].shape == (5, *FLOW_SHAPE)
+
+
+def test_install_fast_reader_applies_to_datasets_opened_later(prepared, monkeypatch):
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    from lerobot_densetact.data.prepare import FAST_FORMAT, install_fast_reader
+
+    monkeypatch.setattr(DatasetReader, "_load_hf_dataset", DatasetReader._load_hf_dataset)  # restored after
+    install_fast_reader()
+    install_fast_reader()  # idempotent
+    recorded, result = prepared
+    assert _read(result.root).hf_dataset.format["type"] == FAST_FORMAT
+    video_ds = _read(recorded, "local/rec")  # video datasets have no image columns in parquet: also fast
+    assert video_ds.hf_dataset.format["type"] == FAST_FORMAT
+    assert video_ds[3][IMAGE_KEYS["tactile_left"]].shape == (3, 96, 128)

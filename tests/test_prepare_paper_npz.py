@@ -1,0 +1,58 @@
+"""Import of the paper's NPZ release (a small NPZ written here in the release's layout)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE
+from lerobot_densetact.data.labels import parse_task
+from lerobot_densetact.data.paper_npz import import_paper_npz
+from lerobot_densetact.data.prepare import PrepareError, load_flow_metadata
+from lerobot_densetact.data.split import load_split
+
+TRIALS, T = 3, 4
+
+
+def _write_release(folder, classes=(0, 1, 2, 3)):
+    rng = np.random.default_rng(0)
+    for k in classes:
+        for name in ("calibrated", "uncalibrated"):
+            flow = rng.random((TRIALS, 2, T, 96, 128), dtype=np.float32) + k
+            np.savez(folder / f"{name}_flow_data_{k}_layers.npz", flow_data=flow)
+        np.savez(folder / f"wrench_data_{k}_layers.npz", wrench_data=np.full((TRIALS, T, 6), k, np.float64))
+        joint = np.arange(TRIALS * T * 4, dtype=np.float64).reshape(TRIALS, T, 4) / 100 + k
+        np.savez(folder / f"joint_data_{k}_layers.npz", joint_data=joint)
+
+
+def test_import_writes_a_prepared_dataset(tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    npz = tmp_path / "zenodo"
+    npz.mkdir()
+    _write_release(npz)
+    result = import_paper_npz(npz, "cloth", "local/paper_cloth", tmp_path / "cloth", progress=False)
+    ds = LeRobotDataset("local/paper_cloth", root=result.root)
+    assert ds.num_episodes == 4 * TRIALS and ds.num_frames == 4 * TRIALS * T
+    with np.load(npz / "uncalibrated_flow_data_2_layers.npz") as f:
+        expected = f["flow_data"][1]  # class 2, trial 1: episode 2 * TRIALS + 1
+    item = ds[(2 * TRIALS + 1) * T + 3]
+    assert parse_task(item["task"]).layers == 2
+    right = item[FLOW_FEATURES["tactile_right"]].numpy()
+    assert right.shape == FLOW_SHAPE and np.array_equal(right, expected[:, 3])
+    state = item["observation.state"].numpy()
+    assert np.allclose(state[8:], 2.0) and not state[4:8].any()  # wrench copied, currents absent (0)
+    assert np.allclose(item["action"].numpy(), state[:4])
+    assert load_flow_metadata(result.root)["method"] == "paper_release"
+    split = load_split(result.root)
+    assert all(len(split["by_class"][str(k)]["test"]) == 1 for k in range(4))
+    stats = json.loads((result.root / "meta" / "stats.json").read_text())
+    train_classes = [split["labels"][ep] for ep in split["train"]]
+    assert np.allclose(stats["observation.state"]["mean"][8], np.mean(train_classes))
+
+
+def test_missing_files_say_where_to_get_them(tmp_path):
+    with pytest.raises(PrepareError, match="Zenodo"):
+        (tmp_path / "npz").mkdir()
+        import_paper_npz(tmp_path / "npz", "cloth", "local/x", tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
