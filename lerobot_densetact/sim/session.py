@@ -145,9 +145,11 @@ class SimFrameSource:
             if s._closed or self.closed:
                 raise ConnectionError("the simulated gripper was disconnected")
             s.sync()
-            frame = s.world.render(self.side)
+            state, renderer = s.world.contact_state(self.side), s.world.renderer(self.side)
             wrench = s.world.wrench(self.side).astype(np.float32) if self.with_wrench else None
             now = s.now()
+        # Rendering takes milliseconds at 1024x768; outside the lock the bus keeps answering meanwhile.
+        frame = renderer.render(state)
         self.next_t += self.period
         if not s.lockstep and self.next_t < now:
             self.next_t = now  # a camera that cannot keep up skips frames rather than queueing them

@@ -13,13 +13,10 @@ rejects writes to EEPROM while its torque is on.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import os
 import select
-import struct
 import termios
 import threading
-import time
 import tty
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -37,6 +34,7 @@ PING, READ, WRITE, REBOOT, SYNC_READ, SYNC_WRITE, BULK_READ, BULK_WRITE = (
 )
 STATUS = 0x55
 BROADCAST_ID = 0xFE
+DRAIN_ID = 0xFD  # reserved by Protocol 2.0, so never a motor: the bus's own marker (see `drain`)
 ERR_INSTRUCTION, ERR_CRC, ERR_DATA_RANGE, ERR_DATA_LENGTH, ERR_DATA_LIMIT, ERR_ACCESS = 2, 3, 4, 5, 6, 7
 HEADER = b"\xff\xff\xfd\x00"
 
@@ -292,7 +290,8 @@ class VirtualDynamixelBus:
         tty.setraw(self._master)
         self.port = os.ttyname(self._slave)
         self._stop = threading.Event()
-        self._processing = threading.Lock()
+        self._drain_lock = threading.Lock()
+        self._drained = threading.Event()
         self._thread = threading.Thread(target=self._serve, name="virtual-dynamixel", daemon=True)
         self._thread.start()
 
@@ -317,25 +316,24 @@ class VirtualDynamixelBus:
             ready, _, _ = select.select([self._master], [], [], 0.05)
             if not ready:
                 continue
-            with self._processing:
-                try:
-                    buffer += os.read(self._master, 4096)
-                except OSError:
-                    return
-                buffer = self._consume(buffer)
+            try:
+                buffer += os.read(self._master, 4096)
+            except OSError:
+                return
+            buffer = self._consume(buffer)
 
     def drain(self) -> None:
         """Return once every byte the driver has written so far has been answered or applied.
 
         A sync write gets no reply, so without this a lockstep clock could step the world before the new
-        goal positions reach the motors.
+        goal positions reach the motors. The kernel hands pty bytes over asynchronously, so the bus sends
+        itself a marker packet down the same line, behind the driver's bytes, and waits for it.
         """
-        while True:
-            with self._processing:
-                waiting = struct.unpack("i", fcntl.ioctl(self._master, termios.FIONREAD, b"\0\0\0\0"))[0]
-                if waiting == 0:
-                    return
-            time.sleep(0.0002)
+        with self._drain_lock:
+            self._drained.clear()
+            os.write(self._slave, instruction_packet(DRAIN_ID, PING))
+            if not self._drained.wait(timeout=5.0):
+                raise TimeoutError("the virtual Dynamixel bus stopped answering")
 
     def _consume(self, buffer: bytes) -> bytes:
         """Answer every complete packet in ``buffer``; return what is left (an incomplete packet)."""
@@ -352,6 +350,9 @@ class VirtualDynamixelBus:
             packet, buffer = buffer[: 7 + length], buffer[7 + length :]
             if crc16(packet[:-2]) != int.from_bytes(packet[-2:], "little"):
                 continue  # a motor ignores a corrupted packet
+            if packet[4] == DRAIN_ID:
+                self._drained.set()
+                continue
             reply = self._answer(packet[4], unstuff(packet[7:-2]))
             if reply:
                 os.write(self._master, reply)

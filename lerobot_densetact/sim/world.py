@@ -226,12 +226,17 @@ class World:
 
     def render(self, side: str) -> np.ndarray:
         """(height, width, 3) uint8 RGB image of one fingertip's camera in the current state."""
-        i = self._side_index(side)
+        return self.renderer(side).render(self.contact_state(side))
+
+    def renderer(self, side: str) -> SensorRenderer:
+        """The camera of one fingertip. ``renderer(side).render(contact_state(side))`` is :meth:`render`
+        in two halves, so that a caller can take the state under a lock and render outside it."""
         r = self._renderers.get(side)
         if r is None:
+            i = self._side_index(side)
             r = SensorRenderer(side, self.width, self.height, self.params, i, compression=self._compression)
             self._renderers[side] = r
-        return r.render(self.contact_state(side))
+        return r
 
     # ------------------------------------------------------------------ internals
     @staticmethod
