@@ -81,7 +81,7 @@ class SimSession:
                 self.world.step(lag)
 
     def advance(self, dt_s: float) -> None:
-        """Lockstep only: move the clock ``dt_s`` on, step the world there and wake whoever waits for a frame."""
+        """Lockstep only: move the clock ``dt_s`` on and step the world there."""
         if not self.lockstep:
             raise RuntimeError("advance() drives a lockstep session; this one follows the wall clock.")
         self.bus.drain()  # the last goal positions are in the motors before time moves on
@@ -127,21 +127,25 @@ class SimSession:
 
 
 class SimFrameSource:
-    """Frames of one simulated fingertip at ``fps``, on the session's clock (a camera's frame timing)."""
+    """Frames of one simulated fingertip on the session's clock.
+
+    Following the wall clock it behaves like a camera at ``fps``: ``grab`` waits for the next frame time.
+    In lockstep it is ``on_demand``: ``grab`` renders the present instant, in the caller's thread, so that
+    no reader thread competes with the bus for the CPU and each observation shows the world it was taken
+    in.
+    """
 
     def __init__(self, session: SimSession, side: str, fps: float, with_wrench: bool):
         self.session, self.side, self.period, self.with_wrench = session, side, 1.0 / fps, with_wrench
+        self.on_demand = session.lockstep
         self.next_t = session.now()
         self.closed = False
 
     def grab(self) -> tuple[np.ndarray, np.ndarray | None]:
         s = self.session
         with s.ticked:
-            while not (s._closed or self.closed) and s.now() < self.next_t - _EPS:
-                if s.lockstep:
-                    s.ticked.wait(timeout=0.5)
-                else:
-                    s.ticked.wait(timeout=self.next_t - s.now())
+            while not self.on_demand and not (s._closed or self.closed) and s.now() < self.next_t - _EPS:
+                s.ticked.wait(timeout=self.next_t - s.now())
             if s._closed or self.closed:
                 raise ConnectionError("the simulated gripper was disconnected")
             s.sync()
@@ -150,9 +154,7 @@ class SimFrameSource:
             now = s.now()
         # Rendering takes milliseconds at 1024x768; outside the lock the bus keeps answering meanwhile.
         frame = renderer.render(state)
-        self.next_t += self.period
-        if not s.lockstep and self.next_t < now:
-            self.next_t = now  # a camera that cannot keep up skips frames rather than queueing them
+        self.next_t = max(self.next_t + self.period, now)  # a camera that falls behind skips frames
         return frame, wrench
 
     def close(self) -> None:

@@ -23,14 +23,20 @@ logger = logging.getLogger(__name__)
 
 
 class FrameSource(Protocol):
+    # False: `grab` blocks until the device's next frame (a reader thread calls it). True: `grab` makes the
+    # frame of this instant (the camera calls it from `read`).
+    on_demand: bool
+
     def grab(self) -> tuple[np.ndarray, np.ndarray | None]:
-        """Block until the next frame; return it as RGB (H, W, 3) uint8 with its wrench (6,) or None."""
+        """The next frame as RGB (H, W, 3) uint8, with its wrench (6,) or None."""
 
     def close(self) -> None: ...
 
 
 class V4L2FrameSource:
     """A DenseTact on a V4L2 device, configured as the paper did (MJPG, fixed exposure)."""
+
+    on_demand = False
 
     def __init__(self, config: DenseTactCameraConfig):
         cv2.setNumThreads(1)
@@ -98,7 +104,15 @@ class DenseTactCamera(Camera):
 
     @property
     def is_connected(self) -> bool:
-        return self.source is not None and self.thread is not None and self.thread.is_alive()
+        if self.source is None:
+            return False
+        return self.on_demand or (self.thread is not None and self.thread.is_alive())
+
+    @property
+    def on_demand(self) -> bool:
+        """True for a source that makes a frame when asked (the lockstep simulator): no reader thread,
+        and every read is the frame of this instant, which is what makes lockstep recording repeatable."""
+        return bool(getattr(self.source, "on_demand", False))
 
     @staticmethod
     def find_cameras() -> list[dict[str, Any]]:
@@ -111,45 +125,44 @@ class DenseTactCamera(Camera):
             raise DeviceAlreadyConnectedError(f"{self} is already connected.")
         self.source = self._injected_source or V4L2FrameSource(self.config)
         self.failure = None
-        self.stop_event = Event()
-        self.thread = Thread(target=self._read_loop, name=f"{self}_read_loop", daemon=True)
-        self.thread.start()
         try:
-            # Wait for a first frame without taking it: in lockstep simulation no other frame comes until
-            # the clock moves on, and the first observation must get this one.
-            if not self.new_frame_event.wait(timeout=max(5.0, self.config.warmup_s)):
-                raise TimeoutError(
-                    f"{self} gave no frame within {max(5.0, self.config.warmup_s):.0f} s of connecting."
-                )
-            self._check_alive()
-            if warmup and self._injected_source is None:
-                deadline = time.perf_counter() + self.config.warmup_s
-                while time.perf_counter() < deadline:
-                    self.async_read(timeout_ms=1000)
+            if self.on_demand:
+                self._store(*self.source.grab())
+                self._check_alive()
+            else:
+                self.stop_event = Event()
+                self.thread = Thread(target=self._read_loop, name=f"{self}_read_loop", daemon=True)
+                self.thread.start()
+                self.async_read(timeout_ms=max(5000.0, self.config.warmup_s * 1000))
+                if warmup:  # let exposure and white balance settle
+                    deadline = time.perf_counter() + self.config.warmup_s
+                    while time.perf_counter() < deadline:
+                        self.async_read(timeout_ms=1000)
         except BaseException:
             self.disconnect()
             raise
         logger.info(f"{self} connected.")
 
+    def _store(self, frame: np.ndarray, wrench: np.ndarray | None) -> None:
+        if frame.shape != (self.config.height, self.config.width, 3):
+            self.failure = RuntimeError(
+                f"{self} delivered a {frame.shape} frame, expected ({self.config.height}, {self.config.width}, 3)."
+            )
+            self.new_frame_event.set()
+            return
+        with self.frame_lock:
+            self.latest_frame, self.latest_wrench = frame, wrench
+            self.latest_timestamp = time.perf_counter()
+        self.new_frame_event.set()
+
     def _read_loop(self) -> None:
         assert self.stop_event is not None and self.source is not None
-        while not self.stop_event.is_set():
+        while not self.stop_event.is_set() and self.failure is None:
             try:
-                frame, wrench = self.source.grab()
+                self._store(*self.source.grab())
             except Exception as e:  # surfaced to the reader, which names the camera
                 self.failure = e
                 self.new_frame_event.set()
-                return
-            if frame.shape != (self.config.height, self.config.width, 3):
-                self.failure = RuntimeError(
-                    f"{self} delivered a {frame.shape} frame, expected ({self.config.height}, {self.config.width}, 3)."
-                )
-                self.new_frame_event.set()
-                return
-            with self.frame_lock:
-                self.latest_frame, self.latest_wrench = frame, wrench
-                self.latest_timestamp = time.perf_counter()
-            self.new_frame_event.set()
 
     def _check_alive(self) -> None:
         if self.source is None:
@@ -170,6 +183,8 @@ class DenseTactCamera(Camera):
     def read_latest(self, max_age_ms: int = 500) -> np.ndarray:
         """The newest frame, new or not, provided it is younger than ``max_age_ms``."""
         self._check_alive()
+        if self.on_demand:
+            return self.async_read()
         with self.frame_lock:
             frame, stamp = self.latest_frame, self.latest_timestamp
         if frame is None or stamp is None:
@@ -181,7 +196,9 @@ class DenseTactCamera(Camera):
     def async_read_with_wrench(self, timeout_ms: float = 200) -> tuple[np.ndarray, np.ndarray | None]:
         """Like :meth:`async_read`, with the wrench measured on that same frame (None if uncalibrated)."""
         self._check_alive()
-        if not self.new_frame_event.wait(timeout=timeout_ms / 1000):
+        if self.on_demand:
+            self._store(*self.source.grab())
+        elif not self.new_frame_event.wait(timeout=timeout_ms / 1000):
             raise TimeoutError(f"{self} gave no frame within {timeout_ms:.0f} ms.")
         self._check_alive()
         with self.frame_lock:
