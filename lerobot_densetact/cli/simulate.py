@@ -31,6 +31,7 @@ from lerobot_densetact.robots.densetact_gripper import (
 from lerobot_densetact.teleoperators.rubbing import DenseTactRub, DenseTactRubConfig
 
 logger = logging.getLogger(__name__)
+RECORDING_CRF = 10
 
 
 @dataclass
@@ -39,7 +40,9 @@ class SimulateDatasetConfig:
     # Where the dataset is written; LeRobot's cache (~/.cache/huggingface/lerobot/<repo_id>) by default.
     root: Path | None = None
     video: bool = True
-    rgb_encoder: RGBEncoderConfig = field(default_factory=RGBEncoderConfig)
+    # AV1 at crf 10 instead of LeRobot's 30: at crf 30 a small tactile video loses a noticeable part of its
+    # optical flow (benchmarks/bench_flow.py); crf 10 keeps the error near 3% of the mean magnitude.
+    rgb_encoder: RGBEncoderConfig = field(default_factory=lambda: RGBEncoderConfig(crf=RECORDING_CRF))
     push_to_hub: bool = False
     private: bool = False
     tags: list[str] | None = None

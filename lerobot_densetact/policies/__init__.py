@@ -1,0 +1,3 @@
+"""LeRobot policies of the project; importing registers them with ``PreTrainedConfig``."""
+
+from . import layer_classifier  # noqa: F401

@@ -1,0 +1,182 @@
+"""Configuration of the layer classifier (``--policy.type=layer_classifier``).
+
+Defaults are the paper's model (Dhawan et al., arXiv 2409.09849): a shared per-frame CNN on both sensors'
+flow magnitude, wrench and joint MLPs, a 3-layer transformer encoder over a 200-frame window, masked mean
+over time, a 160-40-4 head, cross-entropy on logits. Every row of the paper's ablation table is a choice
+of ``inputs``, ``flow_backbone``, ``head`` and ``n_frames``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+
+from lerobot_densetact.constants import NUM_CLASSES
+
+from .optim import PeriodicResetAdamConfig
+
+LAYER_CLASSIFIER = "layer_classifier"
+
+# Input names (``--policy.inputs``). "flow_angle_left" is the left sensor's flow direction, encoded as the
+# magnitude-weighted unit vector (see modeling_layer_classifier.encode_flow_angle).
+FLOW_LEFT, FLOW_RIGHT, FLOW_ANGLE_LEFT, WRENCH, JOINTS = (
+    "flow_left",
+    "flow_right",
+    "flow_angle_left",
+    "wrench",
+    "joints",
+)
+INPUTS: tuple[str, ...] = (FLOW_LEFT, FLOW_RIGHT, FLOW_ANGLE_LEFT, WRENCH, JOINTS)
+BACKBONES: tuple[str, ...] = ("cnn", "cnn_bn", "resnet18")
+HEADS: tuple[str, ...] = ("transformer", "none")
+RECIPES: tuple[str, ...] = ("fast", "paper")
+
+
+@PreTrainedConfig.register_subclass(LAYER_CLASSIFIER)
+@dataclass
+class LayerClassifierConfig(PreTrainedConfig):
+    """How many layers (0..3) of cloth or paper the gripper holds, from a window of tactile data.
+
+    Window: ``observation_delta_indices`` = ``0, s, 2s, ... (n_frames-1)*s`` (s = ``frame_stride``): the
+    window *starts* at the sampled frame and looks forward, so a window sampled at frame 0 covers the grasp
+    and the rub, like the paper's. Frames past the episode end are padding (``*_is_pad``), masked out of
+    the CNN, the attention and the mean. ``pad_windows=False`` forbids padding: every window must fit in its
+    episode (an error names the short episodes), and training samples only full windows.
+    ``drop_n_last_frames`` (read by lerobot-train's sampler) is set from the data when left at None: the
+    largest value that keeps every training episode's frame 0 (so windows are full where episodes allow).
+
+    Train/test separation: the policy reads ``<dataset root>/meta/split.json`` (written by
+    ``densetact prepare``) when lerobot-train builds it, and only ``train`` episodes enter the training
+    loss; ``test`` episodes never enter any loss (also not lerobot-train's eval loss), and the state
+    normalisation stats are recomputed from the training episodes only. Pass
+    ``--dataset.episodes=[train ids]`` as well so that no time is spent loading other episodes.
+    """
+
+    n_obs_steps: int = 1
+
+    # Window.
+    n_frames: int = 200
+    frame_stride: int = 1
+    pad_windows: bool = True
+    drop_n_last_frames: int | None = None
+
+    # Inputs and architecture (the ablation switches).
+    inputs: list[str] = field(default_factory=lambda: [FLOW_LEFT, FLOW_RIGHT, WRENCH, JOINTS])
+    flow_backbone: str = "cnn"  # cnn | cnn_bn (the paper's CNN*) | resnet18 (torchvision, random init)
+    head: str = "transformer"  # transformer | none (naive per-window classifier: masked mean of frames)
+    flow_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
+    flow_hidden_dim: int = 512
+    flow_dim: int = 60
+    flow_angle_dim: int = 40
+    cnn_dropout: float = 0.5  # cnn_bn only
+    wrench_dims: list[int] = field(default_factory=lambda: [64, 32, 24])
+    joint_dims: list[int] = field(default_factory=lambda: [64, 32, 16])
+    n_heads: int = 8
+    n_layers: int = 3
+    dim_feedforward: int = 2048
+    dropout: float = 0.1
+    head_hidden_dim: int = 40
+    num_classes: int = NUM_CLASSES
+
+    # Flow magnitude is in pixels of the 768x1024 image (about 0-30 px); it is divided by this scale.
+    flow_scale_px: float = 10.0
+    # Names of observation.state's entries (filled from the dataset; joints and wrench are found by name).
+    state_feature_names: list[str] | None = None
+
+    # Data split (see the class docstring).
+    train_split: str = "train"
+    holdout_split: str = "test"
+    train_episodes: list[int] | None = None
+    holdout_episodes: list[int] | None = None
+    train_only_stats: bool = True
+
+    # Provenance, for the model card (filled from the dataset when training).
+    dataset_repo_id: str | None = None
+    flow_info: str | None = None  # the dataset's meta/flow.json, as JSON text
+
+    # Training recipe: "fast" (AdamW, see bench_recipes) or "paper" (Adam 5e-5, state reset every 10
+    # epochs, clip 1.0; also pass --batch_size=2).
+    recipe: str = "fast"
+    optimizer_lr: float = 1e-3
+    optimizer_weight_decay: float = 1e-2
+    optimizer_grad_clip_norm: float = 1.0
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,  # flow: scaled by flow_scale_px in the model
+            "STATE": NormalizationMode.MEAN_STD,  # observation.state: joints, currents, wrench
+            "ACTION": NormalizationMode.IDENTITY,  # unused
+        }
+    )
+
+    push_to_hub: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        unknown = [name for name in self.inputs if name not in INPUTS]
+        if unknown or not self.inputs:
+            raise ValueError(f"Unknown or empty inputs {unknown or self.inputs}: choose from {list(INPUTS)}.")
+        if len(set(self.inputs)) != len(self.inputs):
+            raise ValueError(f"Duplicate inputs in {self.inputs}.")
+        if self.flow_backbone not in BACKBONES:
+            raise ValueError(f"flow_backbone must be one of {list(BACKBONES)}, got {self.flow_backbone!r}.")
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {list(HEADS)}, got {self.head!r}.")
+        if self.recipe not in RECIPES:
+            raise ValueError(f"recipe must be one of {list(RECIPES)}, got {self.recipe!r}.")
+        if self.n_frames < 1 or self.frame_stride < 1:
+            raise ValueError("n_frames and frame_stride must be >= 1.")
+        if self.num_classes != NUM_CLASSES:
+            raise ValueError(f"num_classes is fixed at {NUM_CLASSES} (0 to {NUM_CLASSES - 1} layers).")
+        if self.n_obs_steps != 1:
+            raise ValueError("n_obs_steps must be 1: the window is set by n_frames and frame_stride.")
+
+    @property
+    def window_span(self) -> int:
+        """Frames from the first to the last frame of a window, inclusive."""
+        return (self.n_frames - 1) * self.frame_stride + 1
+
+    @property
+    def uses_flow(self) -> bool:
+        return any(name in self.inputs for name in (FLOW_LEFT, FLOW_RIGHT, FLOW_ANGLE_LEFT))
+
+    @property
+    def uses_state(self) -> bool:
+        return WRENCH in self.inputs or JOINTS in self.inputs
+
+    def get_optimizer_preset(self):
+        if self.recipe == "paper":
+            return PeriodicResetAdamConfig()
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self):
+        return None
+
+    def validate_features(self) -> None:
+        from .modeling_layer_classifier import required_input_keys
+
+        missing = [key for key in required_input_keys(self) if key not in (self.input_features or {})]
+        if missing:
+            raise ValueError(
+                f"The layer classifier's inputs {self.inputs} need the features {missing}, which the "
+                "dataset does not have. Flow features come from `densetact prepare`: run it on the "
+                "recorded dataset and train on the prepared copy."
+            )
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(0, self.window_span, self.frame_stride))
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

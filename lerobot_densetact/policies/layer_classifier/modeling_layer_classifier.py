@@ -1,0 +1,520 @@
+"""The layer classifier: tactile flow, wrench and joints over a window -> 0, 1, 2 or 3 layers.
+
+Built as the paper describes, with its reference code's two bugs fixed: the transformer attends over time
+(``batch_first=True`` with (batch, time, feature) tensors) and the loss is cross-entropy on logits.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import OBS_STATE
+from torch import Tensor, nn
+
+from lerobot_densetact.constants import (
+    FLOW_FEATURES,
+    NUM_CLASSES,
+    POSITION_FEATURES,
+    STATE_FEATURES,
+    TACTILE_LEFT,
+    TACTILE_RIGHT,
+    WRENCH_FEATURES,
+)
+from lerobot_densetact.data.labels import parse_task
+from lerobot_densetact.data.split import SPLIT_PATH, load_split
+
+from .configuration_layer_classifier import (
+    FLOW_ANGLE_LEFT,
+    FLOW_LEFT,
+    FLOW_RIGHT,
+    JOINTS,
+    LAYER_CLASSIFIER,
+    WRENCH,
+    LayerClassifierConfig,
+)
+
+logger = logging.getLogger(__name__)
+
+PREPARE_HINT = "run `densetact prepare` on the recorded dataset and use the prepared copy"
+
+
+def required_input_keys(config: LayerClassifierConfig) -> list[str]:
+    keys = []
+    if FLOW_LEFT in config.inputs or FLOW_ANGLE_LEFT in config.inputs:
+        keys.append(FLOW_FEATURES[TACTILE_LEFT])
+    if FLOW_RIGHT in config.inputs:
+        keys.append(FLOW_FEATURES[TACTILE_RIGHT])
+    if config.uses_state:
+        keys.append(OBS_STATE)
+    return keys
+
+
+def labels_from_tasks(tasks: list[str] | tuple[str, ...] | str) -> Tensor:
+    """Class indices (= layer counts) from task strings; an error names the format or the class limit."""
+    if isinstance(tasks, str):
+        tasks = [tasks]
+    labels = []
+    for task in tasks:
+        label = parse_task(task)
+        if label.layers >= NUM_CLASSES:
+            raise ValueError(
+                f"The task {task!r} has {label.layers} layers, but the layer classifier has {NUM_CLASSES} "
+                f"classes: 0 to {NUM_CLASSES - 1} layers. Leave such episodes out (--dataset.episodes)."
+            )
+        labels.append(label.layers)
+    return torch.tensor(labels, dtype=torch.long)
+
+
+def encode_flow_angle(magnitude: Tensor, angle: Tensor) -> Tensor:
+    """The flow direction as the magnitude-weighted unit vector ``(m cos a, m sin a)``, i.e. the flow itself.
+
+    Raw angles jump by 2*pi at the wrap and are noise where nothing moves; the vector is continuous in the
+    angle and fades out with the magnitude, so a CNN can pool it (block means of vectors are meaningful).
+    """
+    return torch.stack([magnitude * torch.cos(angle), magnitude * torch.sin(angle)], dim=-3)
+
+
+def mlp(dims: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class FlowCNN(nn.Module):
+    """Per-frame CNN: 3x3 stride-2 convs (1-16-32-64-128: 96x128 -> 6x8), then 6144-512-``out_dim``."""
+
+    def __init__(self, config: LayerClassifierConfig, in_channels: int, out_dim: int, hw: tuple[int, int]):
+        super().__init__()
+        bn = config.flow_backbone == "cnn_bn"
+        convs: list[nn.Module] = []
+        c = in_channels
+        for out_c in config.flow_channels:
+            convs.append(nn.Conv2d(c, out_c, kernel_size=3, stride=2, padding=1))
+            if bn:
+                convs.append(nn.BatchNorm2d(out_c))
+            convs.append(nn.ReLU())
+            c = out_c
+        self.convs = nn.Sequential(*convs)
+        with torch.no_grad():
+            flat = self.convs(torch.zeros(1, in_channels, *hw)).numel()
+        fc: list[nn.Module] = [nn.Flatten(), nn.Linear(flat, config.flow_hidden_dim), nn.ReLU()]
+        if bn:
+            fc.append(nn.Dropout(config.cnn_dropout))
+        fc.append(nn.Linear(config.flow_hidden_dim, out_dim))
+        self.fc = nn.Sequential(*fc)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc(self.convs(x))
+
+
+class FlowResNet18(nn.Module):
+    """torchvision's ResNet-18, random init (no download), first conv for flow channels."""
+
+    def __init__(self, in_channels: int, out_dim: int):
+        super().__init__()
+        import torchvision
+
+        net = torchvision.models.resnet18(weights=None, num_classes=out_dim)
+        net.conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
+        self.net = net
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+def make_backbone(config: LayerClassifierConfig, in_channels: int, out_dim: int, hw) -> nn.Module:
+    if config.flow_backbone == "resnet18":
+        return FlowResNet18(in_channels, out_dim)
+    return FlowCNN(config, in_channels, out_dim, hw)
+
+
+def _per_valid_frame(module: nn.Module, x: Tensor, valid: Tensor, out_dim: int) -> Tensor:
+    """Apply ``module`` to the valid frames of ``x`` (B, T, ...) only; padding frames get zeros.
+
+    Padding frames never reach the network, so they cannot shift BatchNorm statistics or cost time.
+    """
+    b, t = x.shape[:2]
+    out = x.new_zeros(b, t, out_dim)
+    if valid.any():
+        out[valid] = module(x[valid])
+    return out
+
+
+class LayerClassifierModel(nn.Module):
+    def __init__(self, config: LayerClassifierConfig):
+        super().__init__()
+        self.config = config
+        features = config.input_features or {}
+        self.state_names = list(config.state_feature_names or STATE_FEATURES)
+        hw = (96, 128)
+        for key in (FLOW_FEATURES[TACTILE_LEFT], FLOW_FEATURES[TACTILE_RIGHT]):
+            if key in features:
+                hw = tuple(features[key].shape[-2:])
+                break
+        token_dim = 0
+        self.flow_sensors = [
+            s for s, name in ((TACTILE_LEFT, FLOW_LEFT), (TACTILE_RIGHT, FLOW_RIGHT)) if name in config.inputs
+        ]
+        if self.flow_sensors:  # one CNN shared by both sensors, as in the paper
+            self.flow_net = make_backbone(config, 1, config.flow_dim, hw)
+            token_dim += config.flow_dim * len(self.flow_sensors)
+        if FLOW_ANGLE_LEFT in config.inputs:
+            self.angle_net = make_backbone(config, 2, config.flow_angle_dim, hw)
+            token_dim += config.flow_angle_dim
+        if WRENCH in config.inputs:
+            self.wrench_idx = self._indices(WRENCH_FEATURES)
+            self.wrench_net = mlp([len(WRENCH_FEATURES), *config.wrench_dims])
+            token_dim += config.wrench_dims[-1]
+        if JOINTS in config.inputs:
+            self.joint_idx = self._indices(POSITION_FEATURES)
+            self.joint_net = mlp([len(POSITION_FEATURES), *config.joint_dims])
+            token_dim += config.joint_dims[-1]
+        self.token_dim = token_dim
+        d_model = token_dim
+        self.proj: nn.Module = nn.Identity()
+        if config.head == "transformer":
+            if token_dim % config.n_heads:
+                # Input subsets whose width is not a multiple of the head count get a linear projection.
+                d_model = math.ceil(token_dim / config.n_heads) * config.n_heads
+                self.proj = nn.Linear(token_dim, d_model)
+            self.pos_embed = nn.Parameter(torch.zeros(1, config.n_frames, d_model))
+            nn.init.normal_(self.pos_embed, std=0.02)
+            layer = nn.TransformerEncoderLayer(
+                d_model,
+                config.n_heads,
+                dim_feedforward=config.dim_feedforward,
+                dropout=config.dropout,
+                batch_first=True,  # (batch, time, feature): attention runs over time
+            )
+            self.encoder = nn.TransformerEncoder(layer, config.n_layers, enable_nested_tensor=False)
+        self.embed_dim = d_model
+        self.head = nn.Sequential(
+            nn.Linear(d_model, config.head_hidden_dim),
+            nn.ReLU(),
+            nn.Linear(config.head_hidden_dim, NUM_CLASSES),
+        )
+        self._init_feature_nets()
+
+    def _init_feature_nets(self) -> None:
+        """He init for the ReLU feature extractors (PyTorch's default shrinks activations layer by layer, so
+        that the flow features start far below the positional encoding and training stalls)."""
+        for name in ("flow_net", "angle_net", "wrench_net", "joint_net"):
+            net = getattr(self, name, None)
+            if net is None or isinstance(net, FlowResNet18):  # torchvision initialises ResNets itself
+                continue
+            for module in net.modules():
+                if isinstance(module, (nn.Conv2d, nn.Linear)):
+                    nn.init.kaiming_normal_(module.weight, nonlinearity="relu")
+                    nn.init.zeros_(module.bias)
+
+    def _indices(self, names) -> list[int]:
+        missing = [n for n in names if n not in self.state_names]
+        if missing:
+            raise ValueError(
+                f"observation.state has no entries named {missing} (it has {self.state_names}); the layer "
+                "classifier looks joints and wrench up by name."
+            )
+        return [self.state_names.index(n) for n in names]
+
+    def tokens(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Per-frame feature vectors (B, T, token_dim) and the valid-frame mask (B, T)."""
+        cfg = self.config
+        keys = required_input_keys(cfg)
+        first = batch[keys[0]]
+        ndim = {OBS_STATE: 3}.get(keys[0], 5)
+        if first.ndim == ndim - 1:  # a single frame without a time axis
+            batch = {k: (v.unsqueeze(1) if k in keys else v) for k, v in batch.items()}
+            first = batch[keys[0]]
+        b, t = first.shape[:2]
+        if t > cfg.n_frames:
+            raise ValueError(f"The window has {t} frames; this model was built for at most {cfg.n_frames}.")
+        pad = torch.zeros(b, t, dtype=torch.bool, device=first.device)
+        for key in keys:
+            is_pad = batch.get(f"{key}_is_pad")
+            if is_pad is not None:
+                pad = pad | is_pad.to(device=first.device, dtype=torch.bool).reshape(b, t)
+        valid = ~pad
+        parts = []
+        for sensor in self.flow_sensors:
+            mag = batch[FLOW_FEATURES[sensor]][:, :, 0:1] / cfg.flow_scale_px
+            parts.append(_per_valid_frame(self.flow_net, mag, valid, cfg.flow_dim))
+        if FLOW_ANGLE_LEFT in cfg.inputs:
+            flow = batch[FLOW_FEATURES[TACTILE_LEFT]]
+            vec = encode_flow_angle(flow[:, :, 0], flow[:, :, 1]) / cfg.flow_scale_px
+            parts.append(_per_valid_frame(self.angle_net, vec, valid, cfg.flow_angle_dim))
+        if cfg.uses_state:
+            state = batch[OBS_STATE]
+            if WRENCH in cfg.inputs:
+                parts.append(self.wrench_net(state[..., self.wrench_idx]))
+            if JOINTS in cfg.inputs:
+                parts.append(self.joint_net(state[..., self.joint_idx]))
+        return torch.cat(parts, dim=-1), valid
+
+    def embed(self, batch: dict[str, Tensor]) -> Tensor:
+        """The window's latent (B, embed_dim): the masked mean over time of the encoder output."""
+        x, valid = self.tokens(batch)
+        x = self.proj(x)
+        if self.config.head == "transformer":
+            x = x + self.pos_embed[:, : x.shape[1]]
+            x = self.encoder(x, src_key_padding_mask=~valid)
+        w = valid.unsqueeze(-1).to(x.dtype)
+        return (x * w).sum(dim=1) / w.sum(dim=1).clamp(min=1.0)
+
+    def forward(self, batch: dict[str, Tensor]) -> Tensor:
+        return self.head(self.embed(batch))
+
+
+class LayerClassifierPolicy(PreTrainedPolicy):
+    """Counts layers (0..3) between the fingertips. ``predict_layers`` gives class probabilities.
+
+    Built by ``lerobot-train`` through ``make_policy`` with ``dataset_meta``: the policy then adopts the
+    dataset (input features, state names, the train/test split of ``meta/split.json``, train-only state
+    stats, window/episode-length checks, provenance for the model card).
+    """
+
+    config_class = LayerClassifierConfig
+    name = LAYER_CLASSIFIER
+
+    def __init__(self, config: LayerClassifierConfig, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        self.config = config
+        if dataset_meta is not None:
+            self.adopt_dataset(dataset_meta)
+        elif config.input_features and not any(
+            ft.type is FeatureType.VISUAL for ft in config.input_features.values()
+        ):
+            self._select_input_features(config.input_features)
+        config.validate_features()
+        self.model = LayerClassifierModel(config)
+        self._train_set = set(config.train_episodes) if config.train_episodes is not None else None
+        self._holdout_set = set(config.holdout_episodes or [])
+        self._empty_batches = 0
+
+    # ---- dataset adoption -------------------------------------------------------------------------
+    def _select_input_features(self, features: dict[str, PolicyFeature]) -> None:
+        """Keep the inputs this model reads; flow is VISUAL so the normalizer leaves it alone."""
+        selected = {}
+        for key in required_input_keys(self.config):
+            if key not in features:
+                if key.startswith("observation.flow."):
+                    raise ValueError(
+                        f"The dataset has no flow feature {key!r} (its features: {sorted(features)}): "
+                        f"{PREPARE_HINT}."
+                    )
+                raise ValueError(
+                    f"The dataset has no {key!r} feature, needed by inputs {self.config.inputs}."
+                )
+            ft = features[key]
+            kind = FeatureType.VISUAL if key.startswith("observation.flow.") else FeatureType.STATE
+            selected[key] = PolicyFeature(type=kind, shape=tuple(ft.shape))
+        self.config.input_features = selected
+
+    def adopt_dataset(self, meta) -> None:
+        cfg = self.config
+        ds_features = meta.features
+        flow_keys = [k for k in FLOW_FEATURES.values() if k in ds_features]
+        if cfg.uses_flow and not flow_keys:
+            raise ValueError(
+                f"The dataset {meta.repo_id!r} has no optical-flow features ({list(FLOW_FEATURES.values())}): "
+                f"{PREPARE_HINT}."
+            )
+        from lerobot.utils.feature_utils import dataset_to_policy_features
+
+        # A trained model's inputs must match the dataset; a fresh one's are all dataset features.
+        previous = {k: v for k, v in (cfg.input_features or {}).items() if k in required_input_keys(cfg)}
+        self._select_input_features(dataset_to_policy_features(ds_features))
+        check_inputs_match(previous, cfg.input_features, where=f"dataset {meta.repo_id!r}")
+        names = list((ds_features.get(OBS_STATE) or {}).get("names") or [])
+        if names and cfg.state_feature_names and list(cfg.state_feature_names) != names:
+            raise ValueError(
+                f"observation.state names differ between the model ({cfg.state_feature_names}) and the "
+                f"dataset ({names})."
+            )
+        if names:
+            cfg.state_feature_names = names
+        root = Path(meta.root)
+        split_path = root / SPLIT_PATH
+        if split_path.is_file():
+            split = load_split(root)
+            if cfg.train_split not in split:
+                raise ValueError(f"{split_path} has no {cfg.train_split!r} list (keys: {sorted(split)}).")
+            cfg.train_episodes = sorted(int(i) for i in split[cfg.train_split])
+            cfg.holdout_episodes = sorted(int(i) for i in split.get(cfg.holdout_split, []))
+        else:
+            logger.warning(
+                f"{split_path} not found: every episode of {meta.repo_id!r} counts as training data. "
+                "`densetact prepare` writes a per-class split; without one, hold test episodes out yourself."
+            )
+            cfg.train_episodes = None
+            cfg.holdout_episodes = None
+        lengths = [int(n) for n in meta.episodes["length"]]
+        episodes = cfg.train_episodes if cfg.train_episodes is not None else range(len(lengths))
+        train_lengths = {int(i): lengths[int(i)] for i in episodes if int(i) < len(lengths)}
+        check_window_fits(cfg, train_lengths)
+        if cfg.drop_n_last_frames is None:
+            shortest = min(train_lengths.values()) if train_lengths else cfg.window_span
+            cfg.drop_n_last_frames = max(0, min(cfg.window_span, shortest) - 1)
+        if cfg.train_only_stats and cfg.train_episodes is not None and OBS_STATE in meta.stats:
+            replace_state_stats(meta, cfg.train_episodes)
+        cfg.dataset_repo_id = meta.repo_id
+        flow_json = root / "meta" / "flow.json"
+        cfg.flow_info = flow_json.read_text() if flow_json.is_file() else None
+
+    # ---- LeRobot policy API -----------------------------------------------------------------------
+    def get_optim_params(self):
+        n_train = len(self._train_set) if self._train_set is not None else 0
+        return [{"params": [p for p in self.parameters() if p.requires_grad], "episodes_per_epoch": n_train}]
+
+    def reset(self):
+        pass
+
+    def _rows_for_loss(self, batch: dict) -> Tensor | None:
+        """Which rows may enter the loss: train episodes when training, never holdout (test) episodes."""
+        ep = batch.get("episode_index")
+        if ep is None:
+            return None
+        ep = ep.reshape(-1).tolist()
+        if self.training and self._train_set is not None:
+            keep = [int(e) in self._train_set for e in ep]
+        else:
+            keep = [int(e) not in self._holdout_set for e in ep]
+        return torch.tensor(keep, dtype=torch.bool)
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        tasks = batch["task"]
+        keep = self._rows_for_loss(batch)
+        if keep is not None and not bool(keep.all()):
+            batch = select_rows(batch, keep)
+            tasks = [t for t, k in zip(tasks, keep.tolist(), strict=True) if k]
+        if len(tasks) == 0:  # nothing from the allowed episodes: a zero loss that touches no data
+            self._empty_batches += 1
+            if self._empty_batches == 10 and self.training:
+                logger.warning(
+                    "10 training batches in a row held no episode of the training split: do "
+                    "--dataset.episodes match the 'train' list of meta/split.json?"
+                )
+            zero = sum(p.sum() for p in self.parameters()) * 0.0
+            return zero, {"n_samples": 0}
+        self._empty_batches = 0
+        labels = labels_from_tasks(tasks).to(next(self.parameters()).device)
+        logits = self.model(batch)
+        loss = F.cross_entropy(logits, labels)
+        accuracy = (logits.argmax(-1) == labels).float().mean().item()
+        return loss, {"accuracy": accuracy, "n_samples": len(tasks)}
+
+    @torch.no_grad()
+    def predict_layers(self, batch: dict[str, Tensor]) -> Tensor:
+        """Class probabilities (B, 4) for 0, 1, 2, 3 layers, from a preprocessed batch of windows."""
+        return F.softmax(self.model(batch), dim=-1)
+
+    @torch.no_grad()
+    def embed(self, batch: dict[str, Tensor]) -> Tensor:
+        """The latent (B, embed_dim) the head classifies (160 for the default model), e.g. for t-SNE."""
+        return self.model.embed(batch)
+
+    def predict_action_chunk(self, batch, **kwargs):
+        raise NotImplementedError("The layer classifier predicts layers, not actions: use predict_layers().")
+
+    def select_action(self, batch, **kwargs):
+        raise NotImplementedError("The layer classifier predicts layers, not actions: use predict_layers().")
+
+    # ---- model card ---------------------------------------------------------------------------------
+    def _save_pretrained(self, save_directory: Path, state_dict=None) -> None:
+        super()._save_pretrained(save_directory, state_dict=state_dict)
+        from .model_card import write_model_card
+
+        write_model_card(self.config, Path(save_directory))
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        from .model_card import make_model_card
+
+        return make_model_card(
+            self.config, train_cfg=cfg, dataset_repo_id=dataset_repo_id, license=license, tags=tags
+        )
+
+
+def select_rows(batch: dict, keep: Tensor) -> dict:
+    out = {}
+    n = keep.shape[0]
+    idx = keep.nonzero().flatten()
+    for key, value in batch.items():
+        if isinstance(value, Tensor) and value.ndim > 0 and value.shape[0] == n:
+            out[key] = value[idx.to(value.device)]
+        elif isinstance(value, (list, tuple)) and len(value) == n:
+            out[key] = [v for v, k in zip(value, keep.tolist(), strict=True) if k]
+        else:
+            out[key] = value
+    return out
+
+
+def check_inputs_match(expected: dict, actual: dict, where: str) -> None:
+    """An error when a trained model's inputs (names, shapes) differ from what ``where`` provides."""
+    if not expected:
+        return
+    problems = []
+    for key, ft in expected.items():
+        if key not in actual:
+            problems.append(f"{key} missing")
+        elif tuple(actual[key].shape) != tuple(ft.shape):
+            problems.append(
+                f"{key} has shape {tuple(actual[key].shape)}, the model expects {tuple(ft.shape)}"
+            )
+    if problems:
+        hint = f" ({PREPARE_HINT})" if any("observation.flow." in p for p in problems) else ""
+        raise ValueError(f"The model's inputs do not match the {where}: " + "; ".join(problems) + hint)
+
+
+def check_window_fits(config: LayerClassifierConfig, lengths: dict[int, int]) -> None:
+    if config.pad_windows:
+        return
+    short = {ep: n for ep, n in lengths.items() if n < config.window_span}
+    if short:
+        listed = ", ".join(f"{ep} ({n} frames)" for ep, n in sorted(short.items())[:10])
+        raise ValueError(
+            f"pad_windows is off but {len(short)} episode(s) are shorter than the window of "
+            f"{config.window_span} frames (n_frames={config.n_frames}, frame_stride={config.frame_stride}): "
+            f"{listed}. Use a shorter window, or --policy.pad_windows=true."
+        )
+
+
+def replace_state_stats(meta, episodes: list[int]) -> None:
+    """Recompute ``observation.state`` stats from ``episodes`` only, in place in ``meta.stats``.
+
+    LeRobot's prepared stats cover every episode, test ones included; lerobot-train builds the normalizer
+    from ``dataset.meta.stats`` after building the policy, so replacing them here keeps test data out of
+    the normalisation too.
+    """
+    import pyarrow.dataset as pads
+
+    table = pads.dataset(Path(meta.root) / "data", format="parquet").to_table(
+        columns=["episode_index", OBS_STATE]
+    )
+    ep = table.column("episode_index").to_numpy()
+    mask = np.isin(ep, np.asarray(episodes))
+    if not mask.any():
+        return
+    values = np.stack(table.column(OBS_STATE).to_numpy(zero_copy_only=False)[mask]).astype(np.float64)
+    old = meta.stats[OBS_STATE]
+    new = {
+        "mean": values.mean(0),
+        "std": values.std(0),
+        "min": values.min(0),
+        "max": values.max(0),
+        "count": np.array([len(values)]),
+    }
+    for key in list(old):
+        if key.startswith("q") and key[1:].isdigit():
+            new[key] = np.quantile(values, int(key[1:]) / 100, axis=0)
+    for key, value in new.items():
+        dtype = np.asarray(old.get(key, value)).dtype
+        old[key] = np.asarray(value).astype(dtype)

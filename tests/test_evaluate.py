@@ -1,0 +1,104 @@
+"""`densetact evaluate`: per-episode predictions on the test split, figures, baseline, clear errors."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from prepared_factory import FixtureSpec, cached_dataset, trained_checkpoint
+
+from lerobot_densetact.cli.evaluate import main
+from lerobot_densetact.constants import STATE_FEATURES
+from lerobot_densetact.evaluate import CheckpointError, load_policy, rub_start, static_grasp_features
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return cached_dataset(tmp_path_factory, "small", FixtureSpec(episodes_per_class=3, frames=20))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(root, tmp_path_factory):
+    return trained_checkpoint(tmp_path_factory, root)
+
+
+def test_evaluate_writes_results_figures_and_card(root, checkpoint, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, ckpt)
+    out = tmp_path / "eval"
+    argv = [
+        f"--policy.path={ckpt}",
+        "--dataset.repo_id=local/small",
+        f"--dataset.root={root}",
+        f"--output_dir={out}",
+    ]
+    assert main(argv) == 0
+    results = json.loads((out / "results.json").read_text())
+    split = json.loads((root / "meta" / "split.json").read_text())
+    assert results["episodes"] == split["test"] and results["n_episodes"] == len(split["test"])
+    assert results["labels"] == [split["labels"][e] for e in split["test"]]
+    assert 0.0 <= results["accuracy"] <= 1.0
+    assert np.asarray(results["confusion_matrix"]).sum() == len(split["test"])
+    assert np.allclose(np.asarray(results["probabilities"]).sum(1), 1.0, atol=1e-5)
+    for name in ("confusion_matrix.png", "tsne.png", "confusion_matrix_baseline.png", "tsne_baseline.png"):
+        assert (out / name).stat().st_size > 1000, name
+    assert "kNN" in results["baseline"]["method"] and 0 <= results["baseline"]["accuracy"] <= 1
+    # The checkpoint now carries the accuracy.
+    assert json.loads((ckpt / "test_results.json").read_text())["accuracy"] == results["accuracy"]
+    assert "Test accuracy: **" in (ckpt / "README.md").read_text()
+    # Averaged windows give one prediction per episode too.
+    assert main(argv + ["--windows=all", "--tsne=false", "--update_checkpoint=false"]) == 0
+
+
+def test_rub_start_is_detected_from_the_joints():
+    n = 30
+    state = np.zeros((n, len(STATE_FEATURES)), dtype=np.float32)
+    names = list(STATE_FEATURES)
+    state[:, 0] = np.minimum(np.arange(n), 8) * -0.05  # left proximal closes for 8 frames
+    t = np.arange(n)
+    state[:, 1] = np.where(t >= 12, 0.12 * np.sin(2 * np.pi * (t - 12) / 10), 0.0)  # rub from frame 12
+    assert rub_start(state, names) == 13  # first frame past a quarter of the excursion
+    state[:, 1] = 0.0  # no distal motion: the end of closing
+    assert rub_start(state, names) == 9
+    state[:, names.index("tactile_left.fx")] = 0.1 * t
+    feats = static_grasp_features(state, names, n_frames=3)  # frames 6, 7, 8: the settled grasp
+    assert feats.shape == (10,)  # 4 joints + 6 wrench
+    assert np.isclose(feats[0], -(0.30 + 0.35 + 0.40) / 3) and np.isclose(feats[4], 0.7)
+
+
+def test_corrupt_checkpoint_is_a_clear_error(checkpoint, tmp_path, root, capsys):
+    bad = tmp_path / "bad"
+    shutil.copytree(checkpoint, bad)
+    (bad / "model.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_policy(bad)
+    argv = [
+        f"--policy.path={bad}",
+        "--dataset.repo_id=local/small",
+        f"--dataset.root={root}",
+        f"--output_dir={tmp_path}/o",
+    ]
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert "corrupt" in capsys.readouterr().err
+    (bad / "model.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="no model.safetensors"):
+        load_policy(bad)
+
+
+def test_inputs_not_in_the_dataset_are_a_clear_error(checkpoint, tmp_path_factory, tmp_path, capsys):
+    noflow = cached_dataset(
+        tmp_path_factory, "noflow", FixtureSpec(episodes_per_class=1, frames=8, with_flow=False)
+    )
+    argv = [
+        f"--policy.path={checkpoint}",
+        "--dataset.repo_id=local/noflow",
+        f"--dataset.root={noflow}",
+        f"--output_dir={tmp_path}/o",
+        "--update_checkpoint=false",
+    ]
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert "densetact prepare" in capsys.readouterr().err
