@@ -217,6 +217,6 @@ def test_install_fast_reader_applies_to_datasets_opened_later(prepared, monkeypa
     install_fast_reader()  # idempotent
     recorded, result = prepared
     assert _read(result.root).hf_dataset.format["type"] == FAST_FORMAT
-    video_ds = _read(recorded, "local/rec")  # video datasets have no image columns in parquet: also fast
-    assert video_ds.hf_dataset.format["type"] == FAST_FORMAT
+    video_ds = _read(recorded, "local/rec")  # a recorded dataset (no flow features) keeps LeRobot's reader
+    assert video_ds.hf_dataset.format["type"] != FAST_FORMAT
     assert video_ds[3][IMAGE_KEYS["tactile_left"]].shape == (3, 96, 128)

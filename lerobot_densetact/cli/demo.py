@@ -1,0 +1,183 @@
+"""`densetact demo`: the whole pipeline on the built-in simulator, as a user would run it by hand.
+
+1. `densetact simulate`: a cloth dataset of every class through the real robot stack (lockstep).
+2. `densetact prepare`: tactile optical flow and the per-class 70/15/15 split.
+3. `lerobot-train --policy.type=layer_classifier`: the stock LeRobot trainer, as a subprocess, on the
+   train episodes only.
+4. `densetact evaluate`: accuracy on the held-out test episodes, confusion matrix, t-SNE, kNN baseline.
+
+Everything lands in ``--output_dir`` (``outputs/demo``); the commands it ran are printed, so each step can
+be rerun or changed by hand.
+"""
+
+import json
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import draccus
+
+from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD
+
+MARKER = ".densetact_demo"
+
+
+@dataclass
+class DemoConfig:
+    output_dir: Path = Path("outputs/demo")
+    material: str = "cloth"
+    episodes_per_class: int = 12
+    seed: int = 0
+    # Tactile image size of the simulated sensors (flow is expressed at 1024x768 whatever this is).
+    width: int = 128
+    height: int = 96
+    flow_method: str = DEFAULT_FLOW_METHOD
+    # lerobot-train: steps, batch size, window (frames) and stride of the classifier.
+    steps: int = 1500
+    batch_size: int = 8
+    n_frames: int = 200
+    frame_stride: int = 2
+    num_workers: int = 1
+
+
+def _say(step: str, command: list[str] | None = None) -> None:
+    print(f"\n=== {step}", flush=True)
+    if command:
+        print("$ " + shlex.join(command), flush=True)
+
+
+def demo(cfg: DemoConfig) -> dict:
+    from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
+    from lerobot_densetact.data.prepare import prepare_dataset
+    from lerobot_densetact.data.split import load_split
+    from lerobot_densetact.evaluate import EvaluationOptions, evaluate
+
+    out = cfg.output_dir.resolve()
+    if out.exists():
+        if not (out / MARKER).exists():
+            raise FileExistsError(
+                f"{out} exists and was not made by `densetact demo`; choose another --output_dir."
+            )
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    (out / MARKER).touch()
+    timings = {}
+    name = f"{cfg.material}_sim"
+    raw_root, flow_root = out / "data" / name, out / "data" / f"{name}_flow"
+
+    start = time.perf_counter()
+    _say(
+        "1/4 simulate",
+        [
+            "densetact", "simulate", f"--material={cfg.material}", f"--episodes_per_class={cfg.episodes_per_class}",
+            f"--seed={cfg.seed}", f"--width={cfg.width}", f"--height={cfg.height}",
+            f"--dataset.repo_id=local/{name}", f"--dataset.root={raw_root}",
+        ],
+    )  # fmt: skip
+    simulate(
+        SimulateConfig(
+            dataset=SimulateDatasetConfig(repo_id=f"local/{name}", root=raw_root),
+            material=cfg.material,
+            episodes_per_class=cfg.episodes_per_class,
+            seed=cfg.seed,
+            width=cfg.width,
+            height=cfg.height,
+        )
+    )
+    timings["simulate_s"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    _say(
+        "2/4 prepare",
+        [
+            "densetact",
+            "prepare",
+            f"--dataset.repo_id=local/{name}",
+            f"--dataset.root={raw_root}",
+            f"--method={cfg.flow_method}",
+        ],
+    )
+    prepare_dataset(
+        f"local/{name}",
+        raw_root,
+        output_repo_id=f"local/{name}_flow",
+        output_root=flow_root,
+        method=cfg.flow_method,
+    )
+    timings["prepare_s"] = time.perf_counter() - start
+
+    split = load_split(flow_root)
+    train_dir = out / "train"
+    train = [
+        str(Path(sys.executable).with_name("lerobot-train")),
+        "--policy.type=layer_classifier",
+        f"--dataset.repo_id=local/{name}_flow",
+        f"--dataset.root={flow_root}",
+        f"--dataset.episodes={json.dumps(sorted(split['train']))}",
+        "--policy.device=cpu",
+        f"--policy.n_frames={cfg.n_frames}",
+        f"--policy.frame_stride={cfg.frame_stride}",
+        f"--steps={cfg.steps}",
+        f"--batch_size={cfg.batch_size}",
+        f"--num_workers={cfg.num_workers}",
+        f"--save_freq={cfg.steps}",
+        f"--log_freq={max(1, cfg.steps // 20)}",
+        "--wandb.enable=false",
+        f"--output_dir={train_dir}",
+    ]
+    start = time.perf_counter()
+    _say("3/4 train", train)
+    subprocess.run(train, check=True)
+    timings["train_s"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    model = train_dir / "checkpoints" / "last" / "pretrained_model"
+    eval_dir = out / "evaluate"
+    _say(
+        "4/4 evaluate",
+        ["densetact", "evaluate", f"--policy.path={model}", f"--dataset.repo_id=local/{name}_flow", f"--dataset.root={flow_root}", f"--output_dir={eval_dir}"],
+    )  # fmt: skip
+    results = evaluate(str(model), f"local/{name}_flow", flow_root, eval_dir, EvaluationOptions())
+    timings["evaluate_s"] = time.perf_counter() - start
+    summary = {
+        "results": results,
+        "timings_s": {k: round(v, 1) for k, v in timings.items()},
+        "model": str(model),
+    }
+    (out / "demo.json").write_text(json.dumps(summary, indent=2, default=str))
+    print(_table(results, timings, model, eval_dir))
+    return summary
+
+
+def _table(results: dict, timings: dict, model: Path, eval_dir: Path) -> str:
+    def pct(value) -> str:
+        return "  n/a" if value is None else f"{100 * value:5.1f}%"
+
+    baseline = results.get("baseline", {})
+    rows = [
+        ("", "layer classifier", "static-grasp kNN"),
+        ("test accuracy", pct(results["accuracy"]), pct(baseline.get("accuracy"))),
+    ]
+    for k in sorted(results["per_class_accuracy"], key=int):
+        rows.append(
+            (
+                f"  {k} layer{'' if k == '1' else 's'}",
+                pct(results["per_class_accuracy"][k]),
+                pct(baseline.get("per_class_accuracy", {}).get(k)),
+            )
+        )
+    lines = ["", "=== results"]
+    lines += [f"{a:<16}{b:>18}{c:>20}" for a, b, c in rows]
+    lines.append(f"test episodes: {results['n_episodes']} ({results['n_correct']} right); chance is 25%")
+    lines.append("time: " + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in timings.items()))
+    lines.append(f"model:   {model}")
+    lines.append(f"figures: {eval_dir} ({', '.join(results.get('figures', {}).values())})")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    demo(draccus.parse(config_class=DemoConfig, args=argv))
