@@ -201,14 +201,19 @@ class DenseTactGripper(Robot):
         print(f"Calibration saved to {self.calibration_fpath}")
 
     def configure(self) -> None:
-        with self.bus.torque_disabled():
-            self.bus.configure_motors()
+        settings = {
+            "Return_Delay_Time": 0,  # answer at once instead of after 500 us
+            "Operating_Mode": OperatingMode.CURRENT_POSITION.value,
+            "Current_Limit": self.config.current_limit_ma,
+            "Position_P_Gain": self.config.position_p_gain,
+            "Position_I_Gain": self.config.position_i_gain,
+            "Position_D_Gain": self.config.position_d_gain,
+        }
+        self.bus.disable_torque(num_retry=BUS_RETRIES)
+        for name, value in settings.items():
             for joint in JOINTS:
-                self.bus.write("Operating_Mode", joint, OperatingMode.CURRENT_POSITION.value)
-                self.bus.write("Current_Limit", joint, self.config.current_limit_ma)
-                self.bus.write("Position_P_Gain", joint, self.config.position_p_gain)
-                self.bus.write("Position_I_Gain", joint, self.config.position_i_gain)
-                self.bus.write("Position_D_Gain", joint, self.config.position_d_gain)
+                self.bus.write(name, joint, value, num_retry=BUS_RETRIES)
+        self.bus.enable_torque(num_retry=BUS_RETRIES)
         self._normal_forces.clear()
         self.grasp_hold = None
         self._last_goal = {}
