@@ -22,6 +22,7 @@ def small(root, seed=0, layers=(0, 2)) -> SimulateConfig:
         width=64,
         height=48,
         teleop=SHORT,
+        num_workers=1,
     )
 
 
@@ -51,6 +52,26 @@ def test_same_seed_same_dataset_other_seed_other_trials(tmp_path):
     a, b, c = (states(tmp_path / name)[0] for name in "abc")
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_two_workers_record_the_same_trials_as_one(tmp_path):
+    one = small(tmp_path / "one", seed=2, layers=[0, 1, 2])
+    two = small(tmp_path / "two", seed=2, layers=[0, 1, 2])
+    two.num_workers = 2
+    simulate(one)
+    simulate(two)
+
+    def by_task(root):
+        ds = LeRobotDataset("local/sim", root=root)
+        state, episodes = states(root)
+        tasks = {e["episode_index"]: e["tasks"][0] for e in ds.meta.episodes}
+        return {tasks[e]: state[episodes == e] for e in np.unique(episodes)}
+
+    a, b = by_task(tmp_path / "one"), by_task(tmp_path / "two")
+    assert a.keys() == b.keys() and len(a) == 3
+    for task in a:
+        np.testing.assert_array_equal(a[task], b[task])
+    assert not any(p.name.startswith(".two.part") for p in tmp_path.iterdir())  # the parts are gone
 
 
 def test_existing_root_is_not_overwritten_by_default(tmp_path):

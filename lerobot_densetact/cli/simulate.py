@@ -8,7 +8,10 @@ seed gives the same dataset. The result is an ordinary LeRobotDataset, like `ler
 
 import logging
 import math
+import multiprocessing
+import os
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,7 +19,8 @@ import draccus
 import numpy as np
 from lerobot.configs.video import RGBEncoderConfig
 from lerobot.datasets import LeRobotDataset
-from lerobot.utils.constants import ACTION, OBS_STR
+from lerobot.datasets.aggregate import aggregate_datasets
+from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STR
 from lerobot.utils.feature_utils import build_dataset_frame, combine_feature_dicts, hw_to_dataset_features
 from tqdm import tqdm
 
@@ -63,6 +67,8 @@ class SimulateConfig:
     height: int = 768
     fps: int = FPS
     grasp_force_threshold: float = 1.4
+    # Processes, each with a simulated gripper of its own (default: one per CPU core).
+    num_workers: int | None = None
     teleop: DenseTactRubConfig = field(default_factory=DenseTactRubConfig)
 
     def __post_init__(self) -> None:
@@ -86,22 +92,48 @@ def trial_seed(seed: int, material: str, layers: int, episode: int) -> int:
 
 
 def simulate(cfg: SimulateConfig) -> LeRobotDataset:
-    root = Path(cfg.dataset.root) if cfg.dataset.root is not None else None
-    if root is not None and root.exists():
+    root = Path(cfg.dataset.root) if cfg.dataset.root is not None else HF_LEROBOT_HOME / cfg.dataset.repo_id
+    if root.exists():
         if not cfg.dataset.overwrite:
             raise FileExistsError(
                 f"{root} already exists. Choose another --dataset.root, or pass --dataset.overwrite=true to replace it."
             )
         shutil.rmtree(root)
-    camera = DenseTactCameraConfig(width=cfg.width, height=cfg.height, fps=cfg.fps)
+    os.environ.setdefault(
+        "SVT_LOG", "1"
+    )  # the AV1 encoder's banner, twice per episode, buries the progress bar
+    trials = [(k, e) for k in cfg.layers for e in range(cfg.episodes_per_class)]
+    frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
+    workers = max(1, min(cfg.num_workers or os.cpu_count() or 1, len(trials)))
+    with tqdm(total=len(trials) * frames_per_trial, desc="simulating trials", unit="frame") as bar:
+        if workers == 1:
+            record_trials(cfg, trials, cfg.dataset.repo_id, root, bar.update)
+        else:
+            _record_in_parallel(cfg, trials, root, workers, bar)
+    dataset = LeRobotDataset(cfg.dataset.repo_id, root=root)
+    if cfg.dataset.push_to_hub:
+        dataset.push_to_hub(tags=cfg.dataset.tags, private=cfg.dataset.private)
+    print(f"Recorded {dataset.num_episodes} simulated trials ({dataset.num_frames} frames) in {dataset.root}")
+    return dataset
+
+
+def record_trials(
+    cfg: SimulateConfig,
+    trials: list[tuple[int, int]],
+    repo_id: str,
+    root: Path,
+    progress: Callable[[int], object],
+) -> None:
+    """Record ``trials`` ((layers, episode) pairs) into a new dataset at ``root``, one episode each."""
+    camera = {"width": cfg.width, "height": cfg.height, "fps": cfg.fps}
     robot = DenseTactGripper(
         DenseTactGripperConfig(
             port="sim",
             id="densetact_sim",
-            tactile_left=camera,
-            tactile_right=DenseTactCameraConfig(width=cfg.width, height=cfg.height, fps=cfg.fps),
+            tactile_left=DenseTactCameraConfig(**camera),
+            tactile_right=DenseTactCameraConfig(**camera),
             grasp_force_threshold=cfg.grasp_force_threshold,
-            sim=DenseTactSimConfig(material=cfg.material, layers=cfg.layers[0], seed=cfg.seed, lockstep=True),
+            sim=DenseTactSimConfig(material=cfg.material, layers=trials[0][0], seed=cfg.seed, lockstep=True),
         )
     )
     teleop = DenseTactRub(cfg.teleop)
@@ -111,7 +143,7 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
         hw_to_dataset_features(robot.observation_features, OBS_STR, cfg.dataset.video),
     )
     dataset = LeRobotDataset.create(
-        cfg.dataset.repo_id,
+        repo_id,
         cfg.fps,
         root=root,
         robot_type=robot.name,
@@ -121,39 +153,88 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
         rgb_encoder=cfg.dataset.rgb_encoder,
     )
     frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
-    trials = [(k, e) for k in cfg.layers for e in range(cfg.episodes_per_class)]
     robot.connect()
     teleop.connect()
     try:
-        with tqdm(total=len(trials) * frames_per_trial, desc="simulating trials", unit="frame") as bar:
-            for layers, episode in trials:
-                task = format_task(cfg.material, layers)
-                bar.set_postfix_str(f"{task}, episode {episode + 1}/{cfg.episodes_per_class}")
-                robot.sim.new_trial(cfg.material, layers, trial_seed(cfg.seed, cfg.material, layers, episode))
-                teleop.start_trial()
-                for _ in range(frames_per_trial):
-                    observation = robot.get_observation()
-                    action = teleop.get_action()
-                    robot.send_action(action)
-                    dataset.add_frame(
-                        {
-                            **build_dataset_frame(dataset.features, observation, prefix=OBS_STR),
-                            **build_dataset_frame(dataset.features, action, prefix=ACTION),
-                            "task": task,
-                        }
-                    )
-                    robot.sim.advance(1.0 / cfg.fps)
-                    bar.update()
-                dataset.save_episode()
+        for layers, episode in trials:
+            task = format_task(cfg.material, layers)
+            robot.sim.new_trial(cfg.material, layers, trial_seed(cfg.seed, cfg.material, layers, episode))
+            teleop.start_trial()
+            for _ in range(frames_per_trial):
+                observation = robot.get_observation()
+                action = teleop.get_action()
+                robot.send_action(action)
+                dataset.add_frame(
+                    {
+                        **build_dataset_frame(dataset.features, observation, prefix=OBS_STR),
+                        **build_dataset_frame(dataset.features, action, prefix=ACTION),
+                        "task": task,
+                    }
+                )
+                robot.sim.advance(1.0 / cfg.fps)
+                progress(1)
+            dataset.save_episode()
     finally:
         dataset.finalize()
         if robot.is_connected:
             robot.disconnect()
         teleop.disconnect()
-    if cfg.dataset.push_to_hub:
-        dataset.push_to_hub(tags=cfg.dataset.tags, private=cfg.dataset.private)
-    print(f"Recorded {dataset.num_episodes} simulated trials ({dataset.num_frames} frames) in {dataset.root}")
-    return dataset
+
+
+def _worker(cfg: SimulateConfig, trials, repo_id: str, root: Path, queue) -> None:
+    try:
+        record_trials(cfg, trials, repo_id, root, queue.put)
+        queue.put("done")
+    except BaseException as e:  # the parent re-raises it once the saved episodes are merged
+        queue.put(("error", f"{type(e).__name__}: {e}"))
+
+
+def _record_in_parallel(cfg: SimulateConfig, trials, root: Path, workers: int, bar: tqdm) -> None:
+    """One simulated gripper per process, each on its share of the trials, merged into one dataset.
+
+    Each trial's seed depends on the trial alone, so the episodes are the same whatever the number of
+    workers; only their order in the dataset follows it (worker by worker)."""
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    parts = [
+        (f"{cfg.dataset.repo_id}_part{i}", root.with_name(f".{root.name}.part{i}")) for i in range(workers)
+    ]
+    for _, part in parts:
+        shutil.rmtree(part, ignore_errors=True)
+    procs = [
+        ctx.Process(target=_worker, args=(cfg, trials[i::workers], repo_id, part, queue), daemon=True)
+        for i, (repo_id, part) in enumerate(parts)
+    ]
+    for proc in procs:
+        proc.start()
+    errors, running = [], workers
+    while running:
+        message = queue.get()
+        if message == "done" or isinstance(message, tuple):
+            running -= 1
+            if isinstance(message, tuple):
+                errors.append(message[1])
+        else:
+            bar.update(message)
+    for proc in procs:
+        proc.join()
+    saved = [
+        (r, p)
+        for r, p in parts
+        if (p / "meta" / "info.json").exists() and LeRobotDataset(r, root=p).num_episodes
+    ]
+    try:
+        if saved:
+            aggregate_datasets(
+                [r for r, _ in saved], cfg.dataset.repo_id, roots=[p for _, p in saved], aggr_root=root
+            )
+    finally:
+        for _, part in parts:
+            shutil.rmtree(part, ignore_errors=True)
+    if errors:
+        raise RuntimeError(
+            f"Simulating failed ({'; '.join(errors)}). The episodes saved before are in {root}."
+        )
 
 
 def main(argv: list[str] | None = None) -> None:

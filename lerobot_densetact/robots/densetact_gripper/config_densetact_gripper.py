@@ -44,7 +44,7 @@ class DenseTactGripperConfig(RobotConfig):
     # The paper used 1.4 N over 20 samples at 20 Hz; 10 samples at LeRobot's 10 Hz span the same second.
     grasp_force_threshold: float = 1.4
     grasp_force_window: int = 10
-    # The hold is released once that mean falls below this fraction of the threshold (contact lost).
+    # The hold is released once the normal force falls below this fraction of the threshold (contact lost).
     grasp_release_fraction: float = 0.25
 
     # The paper's motor settings: current-based position control, P 600 I 0 D 500, 350 mA.

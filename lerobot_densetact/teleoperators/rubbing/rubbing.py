@@ -105,7 +105,9 @@ class DenseTactRub(Teleoperator):
 
     @property
     def trial_time_s(self) -> float | None:
-        return None if self._t0 is None else self.clock() - self._t0
+        # Rounded to the microsecond: a clock that sums 0.1 s steps must not land a phase boundary (0.5 s
+        # vs 0.49999999999999) on different frames depending on when the trial started.
+        return None if self._t0 is None else round(self.clock() - self._t0, 6)
 
     def get_action(self) -> dict[str, float]:
         phase = _record_loop_phase()
@@ -122,7 +124,7 @@ class DenseTactRub(Teleoperator):
         else:
             if self._t0 is None:
                 self.start_trial()
-            pose = trial_pose(self.config, self.clock() - self._t0)
+            pose = trial_pose(self.config, self.trial_time_s)
         return {key: math.degrees(a) for key, a in zip(POSITION_FEATURES, pose, strict=True)}
 
     def send_feedback(self, feedback: dict[str, Any]) -> None:
