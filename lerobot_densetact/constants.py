@@ -25,3 +25,8 @@ FLOW_SHAPE: tuple[int, int, int] = (2, 96, 128)  # magnitude, angle; 768x1024 po
 
 NUM_CLASSES = 4  # 0, 1, 2 or 3 layers, as in the paper
 FPS = 10  # the paper's data rate
+
+# How our commands open datasets' videos. PyAV ships its own FFmpeg; naming it spares every dataset opened
+# without system FFmpeg libraries LeRobot's long "torchcodec cannot be loaded" warning. Our code decodes
+# videos itself (data.prepare), so nothing is slower for it.
+VIDEO_BACKEND = "pyav"

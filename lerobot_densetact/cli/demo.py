@@ -21,7 +21,7 @@ from pathlib import Path
 
 import draccus
 
-from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD
+from lerobot_densetact.constants import VIDEO_BACKEND
 
 MARKER = ".densetact_demo"
 
@@ -30,12 +30,13 @@ MARKER = ".densetact_demo"
 class DemoConfig:
     output_dir: Path = Path("outputs/demo")
     material: str = "cloth"
-    episodes_per_class: int = 12
+    episodes_per_class: int = 8
     seed: int = 0
-    # Tactile image size of the simulated sensors (flow is expressed at 1024x768 whatever this is).
-    width: int = 128
-    height: int = 96
-    flow_method: str = DEFAULT_FLOW_METHOD
+    # Tactile image size of the simulated sensors (flow is expressed at 1024x768 whatever this is), and a
+    # flow method that works at that size without upsampling (Farneback on 256x192).
+    width: int = 256
+    height: int = 192
+    flow_method: str = "farneback_quarter"
     # lerobot-train: steps, batch size, window (frames) and stride of the classifier.
     steps: int = 1500
     batch_size: int = 8
@@ -119,6 +120,7 @@ def demo(cfg: DemoConfig) -> dict:
         f"--dataset.root={flow_root}",
         f"--dataset.episodes={json.dumps(sorted(split['train']))}",
         "--policy.device=cpu",
+        f"--dataset.video_backend={VIDEO_BACKEND}",
         f"--policy.n_frames={cfg.n_frames}",
         f"--policy.frame_stride={cfg.frame_stride}",
         f"--steps={cfg.steps}",

@@ -25,7 +25,7 @@ from lerobot.utils.feature_utils import build_dataset_frame, combine_feature_dic
 from tqdm import tqdm
 
 from lerobot_densetact.cameras.densetact import DenseTactCameraConfig
-from lerobot_densetact.constants import FPS
+from lerobot_densetact.constants import FPS, VIDEO_BACKEND
 from lerobot_densetact.data.labels import MAX_LAYERS, format_task
 from lerobot_densetact.robots.densetact_gripper import (
     DenseTactGripper,
@@ -110,7 +110,7 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
             record_trials(cfg, trials, cfg.dataset.repo_id, root, bar.update)
         else:
             _record_in_parallel(cfg, trials, root, workers, bar)
-    dataset = LeRobotDataset(cfg.dataset.repo_id, root=root)
+    dataset = LeRobotDataset(cfg.dataset.repo_id, root=root, video_backend=VIDEO_BACKEND)
     if cfg.dataset.push_to_hub:
         dataset.push_to_hub(tags=cfg.dataset.tags, private=cfg.dataset.private)
     print(f"Recorded {dataset.num_episodes} simulated trials ({dataset.num_frames} frames) in {dataset.root}")
@@ -151,6 +151,7 @@ def record_trials(
         use_videos=cfg.dataset.video,
         image_writer_threads=cfg.dataset.image_writer_threads,
         rgb_encoder=cfg.dataset.rgb_encoder,
+        video_backend=VIDEO_BACKEND,
     )
     frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
     robot.connect()
@@ -221,7 +222,8 @@ def _record_in_parallel(cfg: SimulateConfig, trials, root: Path, workers: int, b
     saved = [
         (r, p)
         for r, p in parts
-        if (p / "meta" / "info.json").exists() and LeRobotDataset(r, root=p).num_episodes
+        if (p / "meta" / "info.json").exists()
+        and LeRobotDataset(r, root=p, video_backend=VIDEO_BACKEND).num_episodes
     ]
     try:
         if saved:

@@ -36,6 +36,7 @@ from lerobot_densetact.constants import (
     STATE_FEATURES,
     TACTILE_LEFT,
     TACTILE_RIGHT,
+    VIDEO_BACKEND,
 )
 from lerobot_densetact.data.labels import format_task
 from lerobot_densetact.data.prepare import (
@@ -116,7 +117,9 @@ def import_paper_npz(
             for key in FLOW_FEATURES.values()
         },
     }
-    out = LeRobotDataset.create(repo_id=repo_id, fps=FPS, features=features, root=root, use_videos=False)
+    out = LeRobotDataset.create(
+        repo_id=repo_id, fps=FPS, features=features, root=root, use_videos=False, video_backend=VIDEO_BACKEND
+    )
     labels: list[int] = []
     flow_stats: dict[int, dict] = {}
     total_frames = 0

@@ -30,9 +30,10 @@ from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
+import datasets
 import numpy as np
 
-from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, TACTILE_SENSORS
+from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, TACTILE_SENSORS, VIDEO_BACKEND
 from lerobot_densetact.data.labels import format_task, parse_task
 from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED, make_split, write_split
 from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD, FLOW_METHODS, FlowComputer, get_flow_method
@@ -454,6 +455,7 @@ def prepare_dataset(
         root=output_root,
         robot_type=meta.robot_type,
         use_videos=False,
+        video_backend=VIDEO_BACKEND,
     )
 
     jobs = _jobs(meta, source_root, flow_method.name)
@@ -470,6 +472,8 @@ def prepare_dataset(
         _init_worker()
         results = map(compute_episode_flows, jobs)
 
+    # LeRobot's per-episode bookkeeping shows a `datasets` progress bar of its own for every episode saved.
+    datasets.disable_progress_bars()
     bar = tqdm(total=len(jobs), desc=f"flow ({flow_method.name})", unit="episode", disable=not progress)
     try:
         for ep, flows, sizes in results:
