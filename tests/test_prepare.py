@@ -220,3 +220,22 @@ def test_install_fast_reader_applies_to_datasets_opened_later(prepared, monkeypa
     video_ds = _read(recorded, "local/rec")  # a recorded dataset (no flow features) keeps LeRobot's reader
     assert video_ds.hf_dataset.format["type"] != FAST_FORMAT
     assert video_ds[3][IMAGE_KEYS["tactile_left"]].shape == (3, 96, 128)
+
+
+def test_fast_reader_works_in_spawned_dataloader_workers(prepared):
+    """lerobot-train's DataLoader workers are spawned: they unpickle the dataset without the plugin."""
+    import torch
+
+    from lerobot_densetact.data.prepare import FAST_FORMAT
+
+    _, result = prepared
+    dataset = _read(result.root, delta_timestamps={FLOW_FEATURES["tactile_left"]: [0.0, 0.1, 0.2]})
+    assert dataset.hf_dataset.format["type"] == FAST_FORMAT  # installed when the plugin was imported
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=2, num_workers=1, multiprocessing_context="spawn"
+    )
+    batch = next(iter(loader))
+    assert batch[FLOW_FEATURES["tactile_left"]].shape == (2, 3, *FLOW_SHAPE)
+    torch.testing.assert_close(
+        batch[FLOW_FEATURES["tactile_left"]][0], dataset[0][FLOW_FEATURES["tactile_left"]]
+    )

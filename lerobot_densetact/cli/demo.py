@@ -37,6 +37,9 @@ class DemoConfig:
     width: int = 256
     height: int = 192
     flow_method: str = "farneback_quarter"
+    # Raw frames instead of AV1 video: lossless and, on 2 cores, a minute faster to write and read back.
+    # (The video path is what `lerobot-record` takes; tests and benchmarks/bench_flow.py cover it.)
+    video: bool = False
     # lerobot-train: steps, batch size, window (frames) and stride of the classifier.
     steps: int = 1500
     batch_size: int = 8
@@ -76,12 +79,12 @@ def demo(cfg: DemoConfig) -> dict:
         [
             "densetact", "simulate", f"--material={cfg.material}", f"--episodes_per_class={cfg.episodes_per_class}",
             f"--seed={cfg.seed}", f"--width={cfg.width}", f"--height={cfg.height}",
-            f"--dataset.repo_id=local/{name}", f"--dataset.root={raw_root}",
+            f"--dataset.repo_id=local/{name}", f"--dataset.root={raw_root}", f"--dataset.video={str(cfg.video).lower()}",
         ],
     )  # fmt: skip
     simulate(
         SimulateConfig(
-            dataset=SimulateDatasetConfig(repo_id=f"local/{name}", root=raw_root),
+            dataset=SimulateDatasetConfig(repo_id=f"local/{name}", root=raw_root, video=cfg.video),
             material=cfg.material,
             episodes_per_class=cfg.episodes_per_class,
             seed=cfg.seed,

@@ -203,7 +203,7 @@ def _record_in_parallel(cfg: SimulateConfig, trials, root: Path, workers: int, b
     for _, part in parts:
         shutil.rmtree(part, ignore_errors=True)
     procs = [
-        ctx.Process(target=_worker, args=(cfg, trials[i::workers], repo_id, part, queue), daemon=True)
+        ctx.Process(target=_worker, args=(cfg, trials[i::workers], repo_id, part, queue))
         for i, (repo_id, part) in enumerate(parts)
     ]
     for proc in procs:

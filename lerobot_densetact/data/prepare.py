@@ -571,6 +571,9 @@ def _fast_formatter_class():
     class ListOfTensorsFormatter(Formatter):
         """Rows as dicts of tensors, columns and batches as lists of tensors (like hf_transform_to_torch)."""
 
+        def __init__(self, features=None, token_per_repo_id=None, registration=None):
+            super().__init__(features=features, token_per_repo_id=token_per_repo_id)
+
         def format_row(self, pa_table):
             row = self.numpy_arrow_extractor().extract_row(pa_table)
             return {k: to_torch(v) for k, v in row.items()}
@@ -592,6 +595,25 @@ def _register_fast_format() -> None:
         _register_formatter(_fast_formatter_class(), FAST_FORMAT)
 
 
+class _FastFormatRegistration:
+    """Travels in the dataset's format options. A DataLoader worker started with ``spawn`` (lerobot-train's
+    default) unpickles the dataset without importing this plugin; unpickling this object registers the
+    format there before the worker's first read."""
+
+    def __reduce__(self):
+        return (_registered, ())
+
+
+def _registered() -> _FastFormatRegistration:
+    _register_fast_format()
+    return _FastFormatRegistration()
+
+
+def _set_fast_format(hf_dataset) -> None:
+    _register_fast_format()
+    hf_dataset.set_format(FAST_FORMAT, registration=_FastFormatRegistration())
+
+
 def use_fast_reader(dataset) -> None:
     """Make an open LeRobotDataset read its float arrays through numpy instead of Python lists.
 
@@ -602,8 +624,7 @@ def use_fast_reader(dataset) -> None:
             f"use_fast_reader() does not decode images and the dataset has image features "
             f"{dataset.meta.image_keys}; use it on prepared (flow) datasets."
         )
-    _register_fast_format()
-    dataset.hf_dataset.set_format(FAST_FORMAT)
+    _set_fast_format(dataset.hf_dataset)
 
 
 def install_fast_reader() -> None:
@@ -623,8 +644,7 @@ def install_fast_reader() -> None:
     def _load_hf_dataset(self):
         hf_dataset = original(self)
         if not self._meta.image_keys and any(key in self._meta.features for key in FLOW_FEATURES.values()):
-            _register_fast_format()
-            hf_dataset.set_format(FAST_FORMAT)
+            _set_fast_format(hf_dataset)
         return hf_dataset
 
     _load_hf_dataset._densetact_fast = True

@@ -10,7 +10,9 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from functools import cached_property
+from typing import TypeVar
 
 import numpy as np
 from lerobot.cameras import make_cameras_from_configs
@@ -35,6 +37,7 @@ from lerobot_densetact.constants import (
 from .config_densetact_gripper import SIM_PORT, DenseTactGripperConfig
 
 logger = logging.getLogger(__name__)
+T = TypeVar("T")
 
 # The paper's open pose (rad), which is also the pose calibration asks for: the fingers are easy to put
 # there by hand (each finger against its open stop), and it fixes the joint zeros of the kinematics.
@@ -140,7 +143,11 @@ class DenseTactGripper(Robot):
 
     def _connect_bus(self) -> None:
         try:
-            self.bus.connect()
+            try:
+                self.bus.connect()
+            except RuntimeError:  # a ping lost to noise looks like a missing motor: look once more
+                self.bus.port_handler.closePort()
+                self.bus.connect()
         except ConnectionError as e:
             from serial.tools import list_ports
 
@@ -160,7 +167,7 @@ class DenseTactGripper(Robot):
 
     @property
     def is_calibrated(self) -> bool:
-        return self.bus.is_calibrated
+        return self._with_retries("Reading the calibration", lambda: self.bus.is_calibrated)
 
     def _write_assembly_calibration(self) -> None:
         self.calibration = {
@@ -251,20 +258,25 @@ class DenseTactGripper(Robot):
         return obs
 
     def _sync_read(self, data_name: str, normalize: bool = True) -> dict[str, float]:
-        """A sync read that survives a lost or late status packet.
+        return self._with_retries(
+            f"Reading {data_name}", lambda: self.bus.sync_read(data_name, normalize=normalize)
+        )
 
-        After a timeout the late reply may still arrive and would be taken for the next read's (the SDK
+    def _with_retries(self, what: str, transaction: Callable[[], T]) -> T:
+        """A bus transaction that survives a lost or late status packet.
+
+        After a timeout the late reply may still arrive and would be taken for the next one's (the SDK
         matches replies by ID only; a shorter one makes it fail with IndexError), so the input is flushed
         before each retry.
         """
         for attempt in range(BUS_RETRIES + 1):
             try:
-                return self.bus.sync_read(data_name, normalize=normalize)
+                return transaction()
             except (ConnectionError, IndexError) as e:
                 if attempt == BUS_RETRIES:
                     raise ConnectionError(
-                        f"Reading {data_name} from the gripper failed {attempt + 1} times ({e}). Check the "
-                        "motors' power and the cable to the OpenRB-150."
+                        f"{what} from the gripper failed {attempt + 1} times ({e}). Check the motors' power and "
+                        "the cable to the OpenRB-150."
                     ) from e
                 time.sleep(0.01)
                 self.bus.port_handler.ser.reset_input_buffer()
