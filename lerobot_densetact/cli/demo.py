@@ -40,11 +40,12 @@ class DemoConfig:
     # Raw frames instead of AV1 video: lossless and, on 2 cores, a minute faster to write and read back.
     # (The video path is what `lerobot-record` takes; tests and benchmarks/bench_flow.py cover it.)
     video: bool = False
-    # lerobot-train: steps, batch size, window (frames) and stride of the classifier.
-    steps: int = 1500
-    batch_size: int = 8
-    n_frames: int = 200
-    frame_stride: int = 2
+    # lerobot-train: steps, batch size, and the classifier's window: 50 frames 4 apart, i.e. the first
+    # 20 s of the trial, a quarter of the paper's per-frame cost (the paper: 200 consecutive frames).
+    steps: int = 150
+    batch_size: int = 4
+    n_frames: int = 50
+    frame_stride: int = 4
     num_workers: int = 1
 
 
