@@ -45,6 +45,7 @@ def time_trial(width: int, height: int, video: bool) -> dict:
                 dataset=SimulateDatasetConfig(repo_id="local/bench", root=Path(tmp) / "ds", video=video),
                 layers=[2],
                 episodes_per_class=1,
+                num_workers=1,  # in this process, so that the episode save can be timed
                 width=width,
                 height=height,
             )
