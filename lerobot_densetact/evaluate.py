@@ -108,7 +108,8 @@ def check_compatible(policy, meta) -> None:
 # ---- reading episodes -------------------------------------------------------------------------------
 
 
-def _column_to_numpy(column) -> np.ndarray:
+def column_to_numpy(column) -> np.ndarray:
+    """A (nested) list column of fixed-size arrays as one float32 array (rows, *shape), without Python lists."""
     import pyarrow as pa
 
     arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
@@ -144,7 +145,7 @@ class EpisodeReader:
             columns=["frame_index", *self.keys], filter=pads.field("episode_index") == int(index)
         )
         order = np.argsort(table.column("frame_index").to_numpy())
-        return {key: _column_to_numpy(table.column(key))[order] for key in self.keys}
+        return {key: column_to_numpy(table.column(key))[order] for key in self.keys}
 
 
 def window(arrays: dict[str, np.ndarray], start: int, n_frames: int, stride: int) -> dict[str, torch.Tensor]:

@@ -39,6 +39,7 @@ from lerobot_densetact.constants import (
 )
 from lerobot_densetact.data.labels import format_task
 from lerobot_densetact.data.split import make_split, write_split
+from lerobot_densetact.evaluate import column_to_numpy
 
 OPEN_POSE = np.array([-0.9, 1.8, 0.9, -1.8], dtype=np.float32)
 CLOSE_POSE = np.array([-0.35, 1.8, 0.35, -1.8], dtype=np.float32)
@@ -198,26 +199,6 @@ def cached_dataset(tmp_path_factory, name: str, spec: FixtureSpec | None = None)
         root.parent.mkdir(parents=True, exist_ok=True)
         make_prepared_dataset(root, spec, repo_id=f"local/{name}")
     return root
-
-
-def column_to_numpy(column) -> np.ndarray:
-    """A (nested) list column of fixed-size arrays as one float32 array (rows, *shape), without Python lists."""
-    import pyarrow as pa
-
-    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    if isinstance(arr, pa.ExtensionArray):  # datasets' ArrayND extension types wrap nested lists
-        arr = arr.storage
-    shape = []
-    while (
-        pa.types.is_list(arr.type)
-        or pa.types.is_fixed_size_list(arr.type)
-        or pa.types.is_large_list(arr.type)
-    ):
-        n = len(arr)
-        arr = arr.flatten()
-        shape.append(len(arr) // max(n, 1))
-    values = arr.to_numpy(zero_copy_only=False).astype(np.float32)
-    return values.reshape(len(column), *shape) if shape else values
 
 
 _TABLES: dict = {}
