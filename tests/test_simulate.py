@@ -97,3 +97,8 @@ def test_a_motor_fault_mid_episode_keeps_the_saved_episodes(tmp_path, monkeypatc
         simulate(small(tmp_path / "a"))
     saved = LeRobotDataset("local/sim", root=tmp_path / "a")
     assert saved.num_episodes == 1 and saved.num_frames == int(np.ceil(SHORT.trial_s * 10))
+
+
+def test_unknown_material_is_refused_before_anything_runs(tmp_path):
+    with pytest.raises(ValueError, match=r"the simulator has \['cloth', 'paper'\]"):
+        SimulateConfig(material="wood")

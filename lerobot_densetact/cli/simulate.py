@@ -32,6 +32,7 @@ from lerobot_densetact.robots.densetact_gripper import (
     DenseTactGripperConfig,
     DenseTactSimConfig,
 )
+from lerobot_densetact.sim import MATERIALS
 from lerobot_densetact.teleoperators.rubbing import DenseTactRub, DenseTactRubConfig
 
 logger = logging.getLogger(__name__)
@@ -72,6 +73,8 @@ class SimulateConfig:
     teleop: DenseTactRubConfig = field(default_factory=DenseTactRubConfig)
 
     def __post_init__(self) -> None:
+        if self.material not in MATERIALS:
+            raise ValueError(f"Unknown --material={self.material!r}; the simulator has {sorted(MATERIALS)}.")
         if self.episodes_per_class < 1:
             raise ValueError(f"episodes_per_class must be at least 1, got {self.episodes_per_class}.")
         bad = [k for k in self.layers if not 0 <= k <= MAX_LAYERS]
