@@ -16,6 +16,7 @@ from lerobot_densetact.sim.virtual_dynamixel import (
     PING,
     READ,
     VirtualDynamixelBus,
+    allow_for_scheduling,
     crc16,
     instruction_packet,
     status_packet,
@@ -96,10 +97,16 @@ def test_read_of_an_address_past_the_table_is_a_range_error(vbus):
     assert reply[8] == 4  # status error: data range
 
 
-def test_lerobot_driver_reads_writes_and_applies_homing_offset(vbus):
+def lerobot_bus(vbus: VirtualDynamixelBus) -> DynamixelMotorsBus:
     bus = DynamixelMotorsBus(
         port=vbus.port, motors={f"m{i}": Motor(i + 1, "xl330-m288", MotorNormMode.DEGREES) for i in range(4)}
     )
+    allow_for_scheduling(bus.port_handler)
+    return bus
+
+
+def test_lerobot_driver_reads_writes_and_applies_homing_offset(vbus):
+    bus = lerobot_bus(vbus)
     bus.connect()
     try:
         assert bus.sync_read("Present_Position", normalize=False) == {
@@ -124,9 +131,7 @@ def test_lerobot_driver_reads_writes_and_applies_homing_offset(vbus):
 
 def test_unplugged_motor_is_reported_by_id(vbus):
     vbus.plugged = {0, 1, 3}
-    bus = DynamixelMotorsBus(
-        port=vbus.port, motors={f"m{i}": Motor(i + 1, "xl330-m288", MotorNormMode.DEGREES) for i in range(4)}
-    )
+    bus = lerobot_bus(vbus)
     with pytest.raises(RuntimeError, match=r"Missing motor IDs:\n  - 3 "):
         bus.connect()
     bus.port_handler.closePort()

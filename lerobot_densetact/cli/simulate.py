@@ -6,6 +6,7 @@ time advances exactly one frame per recorded frame, so recording is faster than 
 seed gives the same dataset. The result is an ordinary LeRobotDataset, like `lerobot-record`'s.
 """
 
+import json
 import logging
 import math
 import multiprocessing
@@ -193,6 +194,13 @@ def _worker(cfg: SimulateConfig, trials, repo_id: str, root: Path, queue) -> Non
         queue.put(("error", f"{type(e).__name__}: {e}"))
 
 
+def _saved_episodes(root: Path) -> int:
+    """Episodes a worker saved, read from its metadata only (opening the dataset would ask the Hub for
+    whatever an interrupted worker did not write)."""
+    info = root / "meta" / "info.json"
+    return json.loads(info.read_text()).get("total_episodes", 0) if info.exists() else 0
+
+
 def _record_in_parallel(cfg: SimulateConfig, trials, root: Path, workers: int, bar: tqdm) -> None:
     """One simulated gripper per process, each on its share of the trials, merged into one dataset.
 
@@ -222,12 +230,7 @@ def _record_in_parallel(cfg: SimulateConfig, trials, root: Path, workers: int, b
             bar.update(message)
     for proc in procs:
         proc.join()
-    saved = [
-        (r, p)
-        for r, p in parts
-        if (p / "meta" / "info.json").exists()
-        and LeRobotDataset(r, root=p, video_backend=VIDEO_BACKEND).num_episodes
-    ]
+    saved = [(r, p) for r, p in parts if _saved_episodes(p)]
     try:
         if saved:
             aggregate_datasets(

@@ -102,6 +102,16 @@ _MOTOR_FIELDS = {
 }
 
 
+# The SDK allows a reply about 34 ms at 1 Mbps, an FTDI adapter's latency budget. This bus is a thread of
+# the driver's own process and on a busy CPU can be scheduled later than that.
+REPLY_TIMEOUT_MS = 250.0
+
+
+def allow_for_scheduling(port_handler: Any) -> None:
+    """Make a ROBOTIS SDK ``PortHandler`` on this bus wait :data:`REPLY_TIMEOUT_MS` for each reply."""
+    port_handler.setPacketTimeout = lambda _length: port_handler.setPacketTimeoutMillis(REPLY_TIMEOUT_MS)
+
+
 def _crc_table() -> list[int]:
     table = []
     for byte in range(256):

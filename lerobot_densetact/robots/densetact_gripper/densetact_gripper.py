@@ -90,6 +90,10 @@ class DenseTactGripper(Robot):
             motors={joint: Motor(MOTOR_IDS[joint], "xl330-m288", MotorNormMode.DEGREES) for joint in JOINTS},
             calibration=self.calibration,
         )
+        if self.sim is not None:
+            from lerobot_densetact.sim.virtual_dynamixel import allow_for_scheduling
+
+            allow_for_scheduling(self.bus.port_handler)
         # The fingertips are cameras too, so that LeRobot's tools (image writer threads, video encoding)
         # treat them as such.
         self.cameras = {
@@ -128,7 +132,9 @@ class DenseTactGripper(Robot):
         if not self.is_calibrated and calibrate:
             if self.calibration:
                 logger.info(f"Writing the calibration in {self.calibration_fpath} to the motors.")
-                self.bus.write_calibration(self.calibration)
+                self._with_retries(
+                    "Writing the calibration", lambda: self.bus.write_calibration(self.calibration)
+                )
             else:
                 logger.warning(
                     f"No calibration for {self} in {self.calibration_fpath}: using the assembly calibration "
@@ -176,8 +182,8 @@ class DenseTactGripper(Robot):
             )
             for joint in JOINTS
         }
-        with self.bus.torque_disabled():
-            self.bus.write_calibration(self.calibration)
+        self.bus.disable_torque(num_retry=BUS_RETRIES)
+        self._with_retries("Writing the calibration", lambda: self.bus.write_calibration(self.calibration))
         self._save_calibration()
 
     def calibrate(self) -> None:
