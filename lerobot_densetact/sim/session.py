@@ -85,10 +85,9 @@ class SimSession:
         if not self.lockstep:
             raise RuntimeError("advance() drives a lockstep session; this one follows the wall clock.")
         self.bus.drain()  # the last goal positions are in the motors before time moves on
-        with self.ticked:
+        with self.lock:
             self._lockstep_time += dt_s
             self.sync()
-            self.ticked.notify_all()
 
     def _follow_wall_clock(self, period_s: float = 0.005) -> None:
         while not self._closed:
