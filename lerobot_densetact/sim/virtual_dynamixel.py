@@ -13,13 +13,17 @@ rejects writes to EEPROM while its torque is on.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import select
 import termios
 import threading
+import time
 import tty
 from collections.abc import Callable, Sequence
 from typing import Any
+
+logger = logging.getLogger(__name__)
 
 # Instructions and status errors of Protocol 2.0 (ROBOTIS e-Manual, "Protocol 2.0").
 PING, READ, WRITE, REBOOT, SYNC_READ, SYNC_WRITE, BULK_READ, BULK_WRITE = (
@@ -328,8 +332,9 @@ class VirtualDynamixelBus:
                 continue
             try:
                 buffer += os.read(self._master, 4096)
-            except OSError:
-                return
+            except OSError:  # EIO while no driver holds the line open: the bus stays up for the next one
+                time.sleep(0.001)
+                continue
             buffer = self._consume(buffer)
 
     def drain(self) -> None:
@@ -363,7 +368,11 @@ class VirtualDynamixelBus:
             if packet[4] == DRAIN_ID:
                 self._drained.set()
                 continue
-            reply = self._answer(packet[4], unstuff(packet[7:-2]))
+            try:
+                reply = self._answer(packet[4], unstuff(packet[7:-2]))
+            except Exception:  # one bad packet must not take the bus down; say why and go on
+                logger.exception("The virtual Dynamixel bus failed to answer a packet")
+                continue
             if reply:
                 os.write(self._master, reply)
 
