@@ -55,11 +55,32 @@ def test_same_seed_same_dataset_other_seed_other_trials(tmp_path):
 
 
 def test_two_workers_record_the_same_trials_as_one(tmp_path):
-    one = small(tmp_path / "one", seed=2, layers=[0, 1, 2])
-    two = small(tmp_path / "two", seed=2, layers=[0, 1, 2])
-    two.num_workers = 2
-    simulate(one)
-    simulate(two)
+    """`densetact simulate` as typed, with two worker processes, against one worker in this process."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    simulate(small(tmp_path / "one", seed=2, layers=[0, 1, 2]))
+    command = [
+        str(Path(sys.executable).with_name("densetact")),
+        "simulate",
+        "--layers=[0,1,2]",
+        "--episodes_per_class=1",
+        "--seed=2",
+        "--width=64",
+        "--height=48",
+        "--num_workers=2",
+        "--dataset.repo_id=local/sim",
+        f"--dataset.root={tmp_path / 'two'}",
+        "--dataset.video=false",
+        "--dataset.image_writer_threads=0",
+        *(
+            f"--teleop.{k}={v}"
+            for k, v in (("settle_s", 0.5), ("close_steps", 40), ("rub_periods", 1), ("release_s", 0.5))
+        ),
+    ]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-4000:]
 
     def by_task(root):
         ds = LeRobotDataset("local/sim", root=root)
