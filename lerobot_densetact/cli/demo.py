@@ -40,6 +40,7 @@ class DemoConfig:
     # Raw frames instead of AV1 video: lossless and, on 2 cores, a minute faster to write and read back.
     # (The video path is what `lerobot-record` takes; tests and benchmarks/bench_flow.py cover it.)
     video: bool = False
+    sim_workers: int = 2  # one simulated gripper per core
     # lerobot-train: steps, batch size, and the classifier's window: 50 frames 4 apart, i.e. the first
     # 20 s of the trial, a quarter of the paper's per-frame cost (the paper: 200 consecutive frames).
     steps: int = 150
@@ -80,7 +81,7 @@ def demo(cfg: DemoConfig) -> dict:
         [
             "densetact", "simulate", f"--material={cfg.material}", f"--episodes_per_class={cfg.episodes_per_class}",
             f"--seed={cfg.seed}", f"--width={cfg.width}", f"--height={cfg.height}",
-            f"--dataset.repo_id=local/{name}", f"--dataset.root={raw_root}", f"--dataset.video={str(cfg.video).lower()}",
+            f"--dataset.repo_id=local/{name}", f"--dataset.root={raw_root}", f"--dataset.video={str(cfg.video).lower()}", f"--num_workers={cfg.sim_workers}",
         ],
     )  # fmt: skip
     simulate(
@@ -91,6 +92,7 @@ def demo(cfg: DemoConfig) -> dict:
             seed=cfg.seed,
             width=cfg.width,
             height=cfg.height,
+            num_workers=cfg.sim_workers,
         )
     )
     timings["simulate_s"] = time.perf_counter() - start
