@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import draccus
 
+from lerobot_densetact.cli.prepare import DatasetRef
+
 
 @dataclass
 class PolicyRef:
@@ -25,17 +27,10 @@ class PolicyRef:
 
 
 @dataclass
-class EvalDatasetRef:
-    # The prepared dataset (from `densetact prepare`), e.g. `me/cloth_flow`.
-    repo_id: str = ""
-    # Its local folder (holding meta/info.json and meta/split.json).
-    root: str | None = None
-
-
-@dataclass
 class EvaluateConfig:
     policy: PolicyRef = field(default_factory=PolicyRef)
-    dataset: EvalDatasetRef = field(default_factory=EvalDatasetRef)
+    # The prepared dataset (from `densetact prepare`, holding meta/split.json), e.g. `me/cloth_flow`.
+    dataset: DatasetRef = field(default_factory=DatasetRef)
     # Output folder; default outputs/evaluate/<dataset name>.
     output_dir: str | None = None
     # Which split of meta/split.json to evaluate on.

@@ -25,10 +25,11 @@ from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD, FLOW_METHODS
 
 @dataclass
 class DatasetRef:
-    # Dataset identifier, e.g. `me/cloth`. For the output, empty means `<dataset.repo_id>_flow`.
+    """A local LeRobot dataset, named as lerobot-train names it (``--dataset.repo_id``, ``--dataset.root``)."""
+
+    # Dataset identifier, e.g. `me/cloth`.
     repo_id: str = ""
-    # Local folder of the dataset (holding meta/info.json). Default: $HF_LEROBOT_HOME/<repo_id>; for the
-    # output, `<dataset.root>_flow`.
+    # Local folder of the dataset (holding meta/info.json). Default: $HF_LEROBOT_HOME/<repo_id>.
     root: str | None = None
 
 
@@ -36,7 +37,8 @@ class DatasetRef:
 class PrepareConfig:
     # The recorded dataset to read.
     dataset: DatasetRef = field(default_factory=DatasetRef)
-    # Where to write the prepared dataset.
+    # Where to write the prepared dataset. Default: repo_id `<dataset.repo_id>_flow`, root
+    # `<dataset.root>_flow`.
     output: DatasetRef = field(default_factory=DatasetRef)
     # Optical-flow method: farneback (the paper's, slow), farneback_half (default), farneback_quarter,
     # dis_ultrafast. See docs/flow.md.
@@ -47,7 +49,7 @@ class PrepareConfig:
     num_workers: int | None = None
     # Seed of the per-class stratified 70/15/15 train/val/test split over episodes.
     split_seed: int = DEFAULT_SPLIT_SEED
-    # Parquet compression of the data files: zstd (default, about 18% smaller) or snappy (LeRobot's).
+    # Parquet compression of the data files: zstd (default, about 18 percent smaller) or snappy (LeRobot's).
     compression: str = "zstd"
     # Show a progress bar.
     progress: bool = True

@@ -47,7 +47,7 @@ class SimulateDatasetConfig:
     root: Path | None = None
     video: bool = True
     # AV1 at crf 10 instead of LeRobot's 30: at crf 30 a small tactile video loses a noticeable part of its
-    # optical flow (benchmarks/bench_flow.py); crf 10 keeps the error near 3% of the mean magnitude.
+    # optical flow (benchmarks/bench_flow.py); crf 10 keeps the error near 3 percent of the mean magnitude.
     rgb_encoder: RGBEncoderConfig = field(default_factory=lambda: RGBEncoderConfig(crf=RECORDING_CRF))
     push_to_hub: bool = False
     private: bool = False
