@@ -204,8 +204,11 @@ def cached_dataset(tmp_path_factory, name: str, spec: FixtureSpec | None = None)
 _TABLES: dict = {}
 
 
-def load_windows(root: Path, n_frames: int, episodes: list[int] | None = None, start: int = 0):
-    """Windows of ``n_frames`` from frame ``start`` of each episode, read straight from the parquet files.
+def load_windows(
+    root: Path, n_frames: int, episodes: list[int] | None = None, start: int = 0, stride: int = 1
+):
+    """Windows of ``n_frames`` every ``stride`` frames from frame ``start`` of each episode, read straight
+    from the parquet files.
 
     Returns (batch dict in LeRobot's collated layout, before preprocessing, episode indices). Faster than
     LeRobotDataset for array features, which it converts through Python lists.
@@ -232,7 +235,7 @@ def load_windows(root: Path, n_frames: int, episodes: list[int] | None = None, s
     out_tasks = []
     for ep in all_eps:
         rows = np.flatnonzero(ep_col == ep)
-        idx = start + np.arange(n_frames)
+        idx = start + stride * np.arange(n_frames)
         pad = idx >= len(rows)
         idx = np.minimum(idx, len(rows) - 1)
         for k in keys:

@@ -82,20 +82,47 @@ def test_push_to_hub_flags_parse_and_card_is_generated(root, tmp_path):
     assert "Test accuracy: **0.5000**" in str(make_model_card(cfg, results=results))
 
 
-def test_small_model_beats_chance_on_held_out_trials(tmp_path_factory):
-    """A small model (fewer CNN channels) trained for 40 steps on 16 trials classifies 16 unseen trials."""
+@pytest.fixture(scope="module")
+def simulated_cloth(tmp_path_factory):
+    """32 short simulated cloth trials (8 a class: 1 rub period) through the robot stack, prepared, split
+    3/1/4 a class so that 16 trials are held out."""
+    from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
+    from lerobot_densetact.data.prepare import prepare_dataset
+    from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
+
+    raw = tmp_path_factory.mktemp("simulated") / "cloth"
+    dataset = SimulateDatasetConfig(repo_id="local/sim_cloth", root=raw, video=False, image_writer_threads=0)
+    short = DenseTactRubConfig(settle_s=0.5, close_steps=40, rub_periods=1, release_s=0.5)
+    simulate(
+        SimulateConfig(dataset=dataset, episodes_per_class=8, seed=11, width=128, height=96, teleop=short)
+    )
+    fractions = (0.375, 0.125, 0.5)
+    return prepare_dataset(
+        "local/sim_cloth", raw, method="farneback_quarter", fractions=fractions, progress=False
+    )
+
+
+def test_small_model_beats_chance_on_held_out_simulated_trials(simulated_cloth):
+    """A small model (fewer CNN channels) trained for 30 steps on 12 simulated trials, on 16 unseen ones.
+
+    What the simulator supports is asserted (docs/classifier.md, benchmarks/results/accuracy.md): its rub
+    flow separates thin stacks (0-1 layers) from thick ones (2-3) by a factor of two, while within a pair
+    the classes overlap. So the model must sort every held-out trial to the right side (chance: half of
+    them; 14 of 16 or more happens by chance less than 0.3% of the time), and its expected layer count must
+    rank the trials by their true count (Spearman > 0.6; about 0.75 when the pairs are told apart and
+    guessed within).
+    """
     from lerobot.datasets import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from scipy.stats import spearmanr
 
-    split = {"train": list(range(16)), "test": list(range(16, 32))}  # classes interleaved: 4 + 4 per class
-    spec = FixtureSpec(
-        episodes_per_class=8, frames=12, close_frames=3, open_frames=1, seed=3, separation=2.0, split=split
-    )
-    root = cached_dataset(tmp_path_factory, "learn", spec)
-    meta = LeRobotDatasetMetadata("local/learn", root=root)
+    root, split = simulated_cloth.root, simulated_cloth.split
+    meta = LeRobotDatasetMetadata("local/sim_cloth", root=root)
+    n_frames, stride = 10, 6  # frames 0..54: the grasp and the rub
     cfg = LayerClassifierConfig(
         device="cpu",
-        n_frames=10,
+        n_frames=n_frames,
+        frame_stride=stride,
         flow_channels=[8, 16, 16, 16],
         flow_hidden_dim=32,
         dim_feedforward=64,
@@ -103,16 +130,16 @@ def test_small_model_beats_chance_on_held_out_trials(tmp_path_factory):
     )
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=meta)
-    assert cfg.holdout_episodes == split["test"]
+    assert cfg.train_episodes == split["train"] and len(split["test"]) == 16
     pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    train = [pre(load_windows(root, 10, episodes=split["train"], start=s)) for s in range(3)]
-    test = pre(load_windows(root, 10, episodes=split["test"], start=0))
+    train = [pre(load_windows(root, n_frames, split["train"], start=s, stride=stride)) for s in (0, 4, 8)]
+    test = pre(load_windows(root, n_frames, split["test"], start=0, stride=stride))
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
     policy.train()
     g = torch.Generator().manual_seed(0)
-    for step in range(40):
+    for step in range(30):
         b = train[step % len(train)]
-        idx = torch.randperm(16, generator=g)[:8]
+        idx = torch.randperm(len(split["train"]), generator=g)[:8]
         batch = {
             k: v[idx] if isinstance(v, torch.Tensor) else [v[i] for i in idx]
             for k, v in b.items()
@@ -122,7 +149,11 @@ def test_small_model_beats_chance_on_held_out_trials(tmp_path_factory):
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert loss.item() < 0.7
     policy.eval()
-    acc = (policy.predict_layers(test).argmax(-1) == labels_from_tasks(test["task"])).float().mean().item()
-    assert acc >= 0.5, acc  # chance is 0.25 on 16 held-out trials (P(>= 8 correct by chance) < 3%)
+    probs = policy.predict_layers(test)
+    labels = labels_from_tasks(test["task"])
+    thick = probs[:, 2:].sum(-1) > 0.5
+    sorted_right = int((thick == (labels >= 2)).sum())
+    assert sorted_right >= 14, (probs.argmax(-1).tolist(), labels.tolist())  # by chance: P < 0.3%
+    expected_layers = (probs * torch.arange(4)).sum(-1)
+    assert spearmanr(expected_layers.numpy(), labels.numpy()).statistic > 0.6

@@ -30,7 +30,8 @@ MARKER = ".densetact_demo"
 class DemoConfig:
     output_dir: Path = Path("outputs/demo")
     material: str = "cloth"
-    episodes_per_class: int = 8
+    # 10 trials a class: the per-class 70/15/15 split holds 2 a class out for test (8 trials).
+    episodes_per_class: int = 10
     seed: int = 0
     # Tactile image size of the simulated sensors (flow is expressed at 1024x768 whatever this is), and a
     # flow method that works at that size without upsampling (Farneback on 256x192).
@@ -41,12 +42,13 @@ class DemoConfig:
     # (The video path is what `lerobot-record` takes; tests and benchmarks/bench_flow.py cover it.)
     video: bool = False
     sim_workers: int = 2  # one simulated gripper per core
-    # lerobot-train: steps, batch size, and the classifier's window: 50 frames 4 apart, i.e. the first
-    # 20 s of the trial, a quarter of the paper's per-frame cost (the paper: 200 consecutive frames).
-    steps: int = 150
-    batch_size: int = 4
-    n_frames: int = 50
-    frame_stride: int = 4
+    # lerobot-train: steps, batch size, and the classifier's window: 25 frames 8 apart, i.e. the paper's
+    # 200-frame (20 s) span at an eighth of its per-frame cost. On 56 simulated cloth trials this window
+    # reached its plateau within 40 steps of 8 (benchmarks/results/accuracy.md).
+    steps: int = 80
+    batch_size: int = 8
+    n_frames: int = 25
+    frame_stride: int = 8
     num_workers: int = 1
 
 

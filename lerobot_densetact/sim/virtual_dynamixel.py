@@ -16,6 +16,7 @@ import contextlib
 import logging
 import os
 import select
+import sys
 import termios
 import threading
 import time
@@ -298,6 +299,9 @@ class VirtualDynamixelBus:
         self.before_access = before_access or (lambda: None)
         self.lock = lock or threading.RLock()
         self.packets_served = 0
+        self.packets_unanswered = 0  # addressed to no listening motor (wrong ID, baud rate or unplugged)
+        self.bad_packets = 0  # failed the CRC
+        self.bytes_read = 0
         # Which motors are cabled to the board (indices into `devices`); None: all of them.
         self.plugged: set[int] | None = None
         self._master, self._slave = os.openpty()
@@ -316,6 +320,21 @@ class VirtualDynamixelBus:
             with contextlib.suppress(OSError):
                 os.close(fd)
 
+    def describe(self) -> str:
+        """What the bus has seen, for error messages when the driver finds no motor."""
+        bauds = sorted({d.baudrate for d in self.devices})
+        frame = sys._current_frames().get(self._thread.ident)
+        where = f"{frame.f_code.co_filename.rsplit('/', 1)[-1]}:{frame.f_lineno}" if frame else "not running"
+        lock_free = self.lock.acquire(blocking=False)
+        if lock_free:
+            self.lock.release()
+        return (
+            f"virtual bus on {self.port}: {self.packets_served} packets served, {self.packets_unanswered} "
+            f"unanswered, {self.bad_packets} with a bad CRC; driver at {self._host_baudrate()} baud, motors at "
+            f"{bauds} baud with IDs {[d.id for d in self.devices]}, plugged {self.plugged or 'all'}; "
+            f"bus thread at {where}, lock {'free' if lock_free else 'held'}, {self.bytes_read} bytes read"
+        )
+
     def _host_baudrate(self) -> int:
         """The baud rate the driver configured on its side of the line (pyserial sets it with termios)."""
         speed = termios.tcgetattr(self._slave)[4]
@@ -331,7 +350,9 @@ class VirtualDynamixelBus:
             if not ready:
                 continue
             try:
-                buffer += os.read(self._master, 4096)
+                chunk = os.read(self._master, 4096)
+                self.bytes_read += len(chunk)
+                buffer += chunk
             except OSError:  # EIO while no driver holds the line open: the bus stays up for the next one
                 time.sleep(0.001)
                 continue
@@ -364,6 +385,7 @@ class VirtualDynamixelBus:
                 return buffer
             packet, buffer = buffer[: 7 + length], buffer[7 + length :]
             if crc16(packet[:-2]) != int.from_bytes(packet[-2:], "little"):
+                self.bad_packets += 1
                 continue  # a motor ignores a corrupted packet
             if packet[4] == DRAIN_ID:
                 self._drained.set()
@@ -395,6 +417,7 @@ class VirtualDynamixelBus:
                 return self._answer_broadcast(instruction, params)
             targets = self._listening(motor_id)
             if not targets:
+                self.packets_unanswered += 1
                 return b""
             device = targets[0]
             alert = device.alert

@@ -166,9 +166,10 @@ class DenseTactGripper(Robot):
         except RuntimeError as e:
             missing = [j for j in JOINTS if f"  - {MOTOR_IDS[j]} " in str(e)]
             named = ", ".join(f"{j} (ID {MOTOR_IDS[j]})" for j in missing) or "see below"
+            sim = f" ({self.sim.bus.describe()})" if self.sim is not None else ""
             raise ConnectionError(
-                f"Motor(s) not answering on {self.config.port!r}: {named}. Check the cable to that motor and "
-                f"its ID and baud rate (`lerobot-setup-motors --robot.type=densetact_gripper`).\n{e}"
+                f"Motor(s) not answering on {self.config.port!r}{sim}: {named}. Check the cable to that motor "
+                f"and its ID and baud rate (`lerobot-setup-motors --robot.type=densetact_gripper`).\n{e}"
             ) from e
 
     @property
