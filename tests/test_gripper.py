@@ -126,3 +126,27 @@ def test_a_camera_that_does_not_open_says_how_to_find_one():
 def test_mismatched_sensor_sizes_are_refused():
     with pytest.raises(ValueError, match="same image size"):
         DenseTactGripperConfig(port="sim", tactile_left=DenseTactCameraConfig(width=64, height=48))
+
+
+def test_sim_runs_at_normal_priority_after_the_thread_was_made_real_time(tmp_path):
+    """SVT-AV1 (LeRobot's AV1 encoder) switches the thread that encodes to SCHED_FIFO when it may (root),
+    and threads and processes started from it inherit that: a real-time driver thread that busy-waits
+    for replies then starved the virtual bus, and a spawned simulate worker found no motor."""
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except PermissionError:
+        pytest.skip("needs the right to use real-time scheduling (root or CAP_SYS_NICE)")
+    robot = DenseTactGripper(gripper_config(tmp_path, layers=1, seed=0))
+    try:
+        bus_thread = robot.sim.bus._thread.native_id
+        assert os.sched_getscheduler(bus_thread) == os.SCHED_OTHER
+        robot.connect()
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))  # as after an episode's encoding
+        robot.get_observation()
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if robot.is_connected:
+            robot.disconnect()

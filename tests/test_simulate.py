@@ -54,11 +54,6 @@ def test_same_seed_same_dataset_other_seed_other_trials(tmp_path):
     assert not np.array_equal(a, c)
 
 
-@pytest.mark.xfail(
-    reason="known, unexplained: inside the full test session one spawned worker sometimes finds no motors "
-    "on its pty (passes run alone; see the session note)",
-    strict=False,
-)
 def test_two_workers_record_the_same_trials_as_one(tmp_path):
     """`densetact simulate` as typed, with two worker processes, against one worker in this process."""
     import subprocess

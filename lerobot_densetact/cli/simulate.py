@@ -69,9 +69,9 @@ class SimulateConfig:
     height: int = 768
     fps: int = FPS
     grasp_force_threshold: float = 1.4
-    # Processes, each with a simulated gripper of its own (2 on a 2-core machine halves the time). Known
-    # issue: run from inside a long test session, a worker has been seen to find no motors on its port.
-    num_workers: int = 1
+    # Processes, each with a simulated gripper of its own (default: one per CPU core; 2 on a 2-core
+    # machine halves the time). The trials are the same whatever the number.
+    num_workers: int | None = None
     teleop: DenseTactRubConfig = field(default_factory=DenseTactRubConfig)
 
     def __post_init__(self) -> None:
@@ -109,7 +109,7 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     )  # the AV1 encoder's banner, twice per episode, buries the progress bar
     trials = [(k, e) for k in cfg.layers for e in range(cfg.episodes_per_class)]
     frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
-    workers = max(1, min(cfg.num_workers, len(trials)))
+    workers = max(1, min(cfg.num_workers or os.cpu_count() or 1, len(trials)))
     with tqdm(total=len(trials) * frames_per_trial, desc="simulating trials", unit="frame") as bar:
         if workers == 1:
             record_trials(cfg, trials, cfg.dataset.repo_id, root, bar.update)

@@ -152,9 +152,10 @@ def channel_stats(flow: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
-def compute_episode_flows(job: EpisodeJob) -> tuple[int, dict[str, np.ndarray], dict]:
-    """Worker: the (T, 2, 96, 128) float32 flow of each sensor of one episode and the source frame size."""
-    flows, sizes = {}, {}
+def compute_episode_flows(job: EpisodeJob) -> tuple[int, dict[str, np.ndarray], dict, dict]:
+    """Worker: the (T, 2, 96, 128) float32 flow of each sensor of one episode, the source frame size and the
+    flow's per-channel stats (computed here, in parallel: the main process writes the episodes one by one)."""
+    flows, sizes, stats = {}, {}, {}
     for sensor, source in job.sources.items():
         computer = FlowComputer(job.method)
         out = np.zeros((job.length, *FLOW_SHAPE), dtype=np.float32)
@@ -172,7 +173,8 @@ def compute_episode_flows(job: EpisodeJob) -> tuple[int, dict[str, np.ndarray], 
                 f"Episode {job.episode_index}: {n} {sensor} frames, its length is {job.length}."
             )
         flows[FLOW_FEATURES[sensor]] = out
-    return job.episode_index, flows, sizes
+        stats[FLOW_FEATURES[sensor]] = channel_stats(out)
+    return job.episode_index, flows, sizes, stats
 
 
 def _init_worker() -> None:
@@ -476,7 +478,7 @@ def prepare_dataset(
     datasets.disable_progress_bars()
     bar = tqdm(total=len(jobs), desc=f"flow ({flow_method.name})", unit="episode", disable=not progress)
     try:
-        for ep, flows, sizes in results:
+        for ep, flows, sizes, episode_stats in results:
             rows = rows_by_episode[ep]
             if len(rows) != len(next(iter(flows.values()))):
                 raise PrepareError(
@@ -489,7 +491,7 @@ def prepare_dataset(
                 frame["task"] = tasks[ep]
                 out.add_frame(frame)
             out.save_episode()
-            flow_stats[ep] = {key: channel_stats(flow) for key, flow in flows.items()}
+            flow_stats[ep] = episode_stats
             for sensor, size in sizes.items():
                 source_sizes[sensor].add(tuple(size))
             bar.update(1)

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from .virtual_dynamixel import VirtualDynamixelBus
+from .virtual_dynamixel import VirtualDynamixelBus, leave_realtime_scheduling
 from .world import World
 
 # The baud-rate register value that `lerobot-setup-motors` leaves on the motors (1 Mbps, LeRobot's default).
@@ -43,6 +43,7 @@ class SimSession:
         lockstep: bool = False,
         factory_new: bool = False,
     ):
+        leave_realtime_scheduling()  # before the bus and physics threads start: they inherit it
         self.lockstep = lockstep
         self.width, self.height, self.physics_hz = width, height, physics_hz
         self.lock = threading.RLock()

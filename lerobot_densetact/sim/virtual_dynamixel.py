@@ -117,6 +117,18 @@ def allow_for_scheduling(port_handler: Any) -> None:
     port_handler.setPacketTimeout = lambda _length: port_handler.setPacketTimeoutMillis(REPLY_TIMEOUT_MS)
 
 
+def leave_realtime_scheduling() -> None:
+    """Put the calling thread back on the normal scheduler if something made it real-time.
+
+    SVT-AV1, LeRobot's AV1 encoder, switches the thread that opens an encoder to SCHED_FIFO at top priority
+    whenever it may (as root), and the thread's new threads and child processes inherit that. A real-time
+    thread that busy-waits for a bus reply, as the ROBOTIS SDK does, then starves this bus's thread and the
+    kernel's pty worker on a small machine, and no reply arrives: "no motor found".
+    """
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def _crc_table() -> list[int]:
     table = []
     for byte in range(256):

@@ -245,6 +245,10 @@ class DenseTactGripper(Robot):
     @check_if_not_connected
     def get_observation(self) -> RobotObservation:
         obs: RobotObservation = {}
+        if self.sim is not None:  # video encoding may have made this thread real-time (see the function)
+            from lerobot_densetact.sim.virtual_dynamixel import leave_realtime_scheduling
+
+            leave_realtime_scheduling()
         self._check_motor_faults()
         positions = self._sync_read("Present_Position")
         currents = self._sync_read("Present_Current", normalize=False)
