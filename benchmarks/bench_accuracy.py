@@ -1,7 +1,7 @@
 """Accuracy of the layer classifier and its ablations on simulated trials, at the scale 2 cores afford.
 
-    .venv/bin/python benchmarks/bench_accuracy.py --data outputs/sim/cloth_flow [outputs/sim/paper_flow] \
-        [--runs default,flow_only,...] [--steps 120] [--seeds 1] [--out benchmarks/results/accuracy]
+    .venv/bin/python benchmarks/bench_accuracy.py --data data/cloth_sim20_flow [data/paper_sim20_flow] \
+        [--runs default,no_flow,...] [--steps 150] [--seeds 1] [--out benchmarks/results/accuracy_cloth]
 
 Datasets come from ``densetact simulate`` + ``densetact prepare`` (see docs/classifier.md for the exact
 commands). Training here is lerobot-train's loop without its process and logging overhead: the same policy
@@ -222,7 +222,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", nargs="+", required=True, help="prepared dataset roots")
     parser.add_argument("--runs", default="default", help=f"comma-separated, from {list(RUNS)}")
-    parser.add_argument("--steps", type=int, default=120)
+    parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--paper-steps", type=int, default=None, help="steps for paper_recipe (default 4x)")
     parser.add_argument("--eval-every", type=int, default=10)
     parser.add_argument("--seeds", type=int, default=1)
