@@ -1,5 +1,6 @@
 """The gripper on the simulator, through its real driver stack: features, force-limited closing, errors."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -112,8 +113,11 @@ def test_missing_serial_port_lists_the_ports_there_are(tmp_path):
 def test_a_silent_motor_is_named(tmp_path):
     robot = DenseTactGripper(gripper_config(tmp_path))
     robot.sim.bus.plugged = {0, 1, 3}  # right_proximal's cable is out
-    with pytest.raises(ConnectionError, match=r"right_proximal \(ID 3\)"):
+    with pytest.raises(ConnectionError, match=r"right_proximal \(ID 3\)") as error:
         robot.connect()
+    # On the simulator the error also says what the virtual bus saw: pings for ID 3 reached it, unanswered.
+    seen = re.search(r"(\d+) packets served, (\d+) unanswered", str(error.value))
+    assert seen and int(seen.group(2)) >= 1 and "plugged {0, 1, 3}" in str(error.value)
     robot.sim.close()
 
 

@@ -44,7 +44,7 @@ class DemoConfig:
     sim_workers: int = 2  # one simulated gripper per core
     # lerobot-train: steps, batch size, and the classifier's window: 25 frames 8 apart, i.e. the paper's
     # 200-frame (20 s) span at an eighth of its per-frame cost. On 56 simulated cloth trials this window
-    # reached its plateau within 40 steps of 8 (benchmarks/results/accuracy.md).
+    # reached its plateau within 40 steps of 8 (benchmarks/results/accuracy_cloth.md).
     steps: int = 80
     batch_size: int = 8
     n_frames: int = 25

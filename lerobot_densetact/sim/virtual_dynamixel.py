@@ -16,7 +16,6 @@ import contextlib
 import logging
 import os
 import select
-import sys
 import termios
 import threading
 import time
@@ -335,16 +334,11 @@ class VirtualDynamixelBus:
     def describe(self) -> str:
         """What the bus has seen, for error messages when the driver finds no motor."""
         bauds = sorted({d.baudrate for d in self.devices})
-        frame = sys._current_frames().get(self._thread.ident)
-        where = f"{frame.f_code.co_filename.rsplit('/', 1)[-1]}:{frame.f_lineno}" if frame else "not running"
-        lock_free = self.lock.acquire(blocking=False)
-        if lock_free:
-            self.lock.release()
         return (
-            f"virtual bus on {self.port}: {self.packets_served} packets served, {self.packets_unanswered} "
-            f"unanswered, {self.bad_packets} with a bad CRC; driver at {self._host_baudrate()} baud, motors at "
-            f"{bauds} baud with IDs {[d.id for d in self.devices]}, plugged {self.plugged or 'all'}; "
-            f"bus thread at {where}, lock {'free' if lock_free else 'held'}, {self.bytes_read} bytes read"
+            f"virtual bus on {self.port}: {self.bytes_read} bytes read, {self.packets_served} packets served, "
+            f"{self.packets_unanswered} unanswered, {self.bad_packets} with a bad CRC; driver at "
+            f"{self._host_baudrate()} baud, motors at {bauds} baud with IDs {[d.id for d in self.devices]}, "
+            f"plugged {self.plugged or 'all'}; bus thread {'alive' if self._thread.is_alive() else 'dead'}"
         )
 
     def _host_baudrate(self) -> int:
