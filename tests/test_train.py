@@ -105,12 +105,12 @@ def simulated_cloth(tmp_path_factory):
 def test_small_model_beats_chance_on_held_out_simulated_trials(simulated_cloth):
     """A small model (fewer CNN channels) trained for 30 steps on 12 simulated trials, on 16 unseen ones.
 
-    What the simulator supports is asserted (docs/classifier.md, benchmarks/results/accuracy.md): its rub
-    flow separates thin stacks (0-1 layers) from thick ones (2-3) by a factor of two, while within a pair
-    the classes overlap. So the model must sort every held-out trial to the right side (chance: half of
-    them; 14 of 16 or more happens by chance less than 0.3% of the time), and its expected layer count must
-    rank the trials by their true count (Spearman > 0.6; about 0.75 when the pairs are told apart and
-    guessed within).
+    What the simulator supports is asserted (docs/classifier.md, benchmarks/results/accuracy_cloth.md): its
+    rub flow separates thin stacks (0-1 layers) from thick ones (2-3) by a factor of two, while within a
+    pair the classes overlap. So the model must sort nearly every held-out trial to the right side, 14 of 16
+    or more (chance sorts half; 14 or more happens by chance less than 0.3% of the time), and its expected
+    layer count must rank the trials by their true count (Spearman > 0.6; about 0.75 when the pairs are
+    told apart and guessed within).
     """
     from lerobot.datasets import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_pre_post_processors
