@@ -31,7 +31,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from prepared_factory import FixtureSpec, load_windows, make_prepared_dataset  # noqa: E402
+from prepared_factory import FixtureSpec, load_windows, make_prepared_dataset, take_rows  # noqa: E402
 
 from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig  # noqa: E402
 from lerobot_densetact.policies.layer_classifier.modeling_layer_classifier import labels_from_tasks  # noqa: E402
@@ -90,11 +90,7 @@ def run(recipe: str, root: Path, meta, split, target: float, seed: int) -> dict:
         ts = time.perf_counter()
         b = train[int(torch.randint(len(train), (1,), generator=g))]
         idx = torch.randperm(n_train, generator=g)[: spec["batch_size"]]
-        batch = {
-            k: v[idx] if isinstance(v, torch.Tensor) else [v[i] for i in idx]
-            for k, v in b.items()
-            if isinstance(v, (torch.Tensor, list))
-        }
+        batch = take_rows(b, idx)
         loss, _ = policy.forward(batch)
         opt.zero_grad()
         loss.backward()

@@ -251,6 +251,17 @@ def load_windows(
     return out
 
 
+def take_rows(batch: dict, idx) -> dict:
+    """Rows ``idx`` (in that order) of a batch from :func:`load_windows`: its tensors and lists."""
+    import torch
+
+    return {
+        k: v[idx] if isinstance(v, torch.Tensor) else [v[i] for i in idx]
+        for k, v in batch.items()
+        if isinstance(v, (torch.Tensor, list))
+    }
+
+
 def lerobot_train_command(root: Path, output_dir: Path, *extra: str) -> list[str]:
     """The stock ``lerobot-train`` console script on a fixture dataset, for subprocess runs."""
     import subprocess

@@ -11,6 +11,7 @@ from prepared_factory import (
     cached_dataset,
     lerobot_train_command,
     load_windows,
+    take_rows,
     trained_checkpoint,
 )
 from safetensors.torch import load_file
@@ -140,11 +141,7 @@ def test_small_model_beats_chance_on_held_out_simulated_trials(simulated_cloth):
     for step in range(30):
         b = train[step % len(train)]
         idx = torch.randperm(len(split["train"]), generator=g)[:8]
-        batch = {
-            k: v[idx] if isinstance(v, torch.Tensor) else [v[i] for i in idx]
-            for k, v in b.items()
-            if isinstance(v, (torch.Tensor, list))
-        }
+        batch = take_rows(b, idx)
         loss, _ = policy.forward(batch)
         opt.zero_grad()
         loss.backward()
