@@ -29,13 +29,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-ROOT = Path(__file__).resolve().parents[1]
+from lerobot_densetact.data.labels import parse_task
+from lerobot_densetact.data.split import load_split
+from lerobot_densetact.evaluate import (
+    EpisodeReader,
+    fit_static_grasp_knn,
+    static_grasp_features,
+    window,
+)
+from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig
+from lerobot_densetact.policies.layer_classifier.optim import PeriodicResetAdamConfig
 
-from lerobot_densetact.data.labels import parse_task  # noqa: E402
-from lerobot_densetact.data.split import load_split  # noqa: E402
-from lerobot_densetact.evaluate import EpisodeReader, static_grasp_features, window  # noqa: E402
-from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig  # noqa: E402
-from lerobot_densetact.policies.layer_classifier.optim import PeriodicResetAdamConfig  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 # The affordable window: the paper's 200 frames, every 8th (25 tokens). See docs/classifier.md.
 WINDOW = {"n_frames": 25, "frame_stride": 8}
@@ -116,8 +121,7 @@ def accuracy(policy, pre, data: Data, episodes: list[int]) -> tuple[float, list[
 
 
 def knn_baseline(data: Data, k: int = 5) -> float:
-    from sklearn.neighbors import KNeighborsClassifier
-    from sklearn.preprocessing import StandardScaler
+    """``densetact evaluate``'s static-grasp baseline on the same split."""
 
     def features(eps):
         return np.stack(
@@ -125,11 +129,8 @@ def knn_baseline(data: Data, k: int = 5) -> float:
         )
 
     train, test = data.split["train"], data.split["test"]
-    scaler = StandardScaler().fit(features(train))
-    knn = KNeighborsClassifier(n_neighbors=min(k, len(train))).fit(
-        scaler.transform(features(train)), [data.labels[e] for e in train]
-    )
-    return float(np.mean(knn.predict(scaler.transform(features(test))) == [data.labels[e] for e in test]))
+    knn, _ = fit_static_grasp_knn(features(train), np.asarray([data.labels[e] for e in train]), k)
+    return float(np.mean(knn.predict(features(test)) == [data.labels[e] for e in test]))
 
 
 def train_one(data: Data, run: Run, seed: int, steps: int, eval_every: int) -> dict:

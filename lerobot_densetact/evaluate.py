@@ -380,11 +380,17 @@ def evaluate(
     return results
 
 
-def static_grasp_baseline(reader, names, tasks, train_eps, test_x, test_y, options, out_dir, figures) -> dict:
+def fit_static_grasp_knn(train_x: np.ndarray, train_y: np.ndarray, k: int):
+    """The baseline's classifier: kNN on standardised static-grasp features (k at most the train size)."""
     from sklearn.neighbors import KNeighborsClassifier
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
+    k = max(1, min(k, len(train_x)))
+    return make_pipeline(StandardScaler(), KNeighborsClassifier(n_neighbors=k)).fit(train_x, train_y), k
+
+
+def static_grasp_baseline(reader, names, tasks, train_eps, test_x, test_y, options, out_dir, figures) -> dict:
     train_x, train_y = [], []
     for ep in tqdm(train_eps, desc="Static-grasp baseline: training episodes", unit="episode"):
         state = reader.episode(ep)[OBS_STATE]
@@ -394,9 +400,7 @@ def static_grasp_baseline(reader, names, tasks, train_eps, test_x, test_y, optio
             continue
         train_x.append(static_grasp_features(state, names, options.grasp_frames))
         train_y.append(layers)
-    k = max(1, min(options.knn_k, len(train_x)))
-    knn = make_pipeline(StandardScaler(), KNeighborsClassifier(n_neighbors=k))
-    knn.fit(np.stack(train_x), np.asarray(train_y))
+    knn, k = fit_static_grasp_knn(np.stack(train_x), np.asarray(train_y), options.knn_k)
     pred = knn.predict(test_x)
     res = {
         "method": f"kNN (k={k}) on joints + wrench averaged over the {options.grasp_frames} frames before the rub",
