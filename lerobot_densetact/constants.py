@@ -24,6 +24,13 @@ FLOW_FEATURES: dict[str, str] = {sensor: f"observation.flow.{sensor}" for sensor
 FLOW_SHAPE: tuple[int, int, int] = (2, 96, 128)  # magnitude, angle; 768x1024 pooled by 8
 
 NUM_CLASSES = 4  # 0, 1, 2 or 3 layers, as in the paper
+# The simulator and the labels go to 5: the paper names 4 and 5 as future work (change detection).
+MAX_LAYERS = 5
+
+# The paper's joint targets (rad, in JOINTS order): the open pose every trial starts from, and the pose the
+# closing moves towards until the force stop ends it.
+OPEN_POSE_RAD: tuple[float, float, float, float] = (-0.9, 1.8, 0.9, -1.8)
+CLOSE_TARGET_RAD: tuple[float, float, float, float] = (-0.35, 1.8, 0.35, -1.8)
 FPS = 10  # the paper's data rate
 
 # How our commands open datasets' videos. PyAV ships its own FFmpeg; naming it spares every dataset opened

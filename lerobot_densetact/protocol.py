@@ -46,6 +46,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from lerobot_densetact.constants import CLOSE_TARGET_RAD, OPEN_POSE_RAD
+
 # Bus order: left proximal, left distal, right proximal, right distal.
 PROXIMAL = (0, 2)
 DISTAL = (1, 3)
@@ -185,8 +187,8 @@ class TrialProtocol:
     which the closing ended.
     """
 
-    open_pose: tuple[float, float, float, float] = (-0.9, 1.8, 0.9, -1.8)
-    close_pose: tuple[float, float, float, float] = (-0.35, 1.8, 0.35, -1.8)
+    open_pose: tuple[float, float, float, float] = OPEN_POSE_RAD
+    close_pose: tuple[float, float, float, float] = CLOSE_TARGET_RAD
     idle_s: float = 1.0
     close_steps: int = 150
     close_step_s: float = 0.05

@@ -2,7 +2,8 @@
 
 import pytest
 
-from lerobot_densetact.data.labels import MAX_LAYERS, Label, format_task, parse_task
+from lerobot_densetact.constants import MAX_LAYERS
+from lerobot_densetact.data.labels import Label, format_task, parse_task
 
 
 @pytest.mark.parametrize("material", ["cloth", "paper"])

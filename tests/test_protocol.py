@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from lerobot_densetact.constants import OPEN_POSE_RAD
 from lerobot_densetact.protocol import (
     PAPER,
     PRESETS,
@@ -16,7 +17,7 @@ from lerobot_densetact.protocol import (
     preset,
 )
 
-OPEN = np.array([-0.9, 1.8, 0.9, -1.8])
+OPEN = np.array(OPEN_POSE_RAD)
 TARGET = np.array([-0.35, 1.8, 0.35, -1.8])
 
 

@@ -10,14 +10,15 @@ import cv2
 import numpy as np
 import pytest
 
+from lerobot_densetact.constants import MAX_LAYERS, OPEN_POSE_RAD
 from lerobot_densetact.protocol import RUB_TEST
-from lerobot_densetact.sim import MATERIALS, MAX_LAYERS, SimMotor, Trial, World, simulate_trial
+from lerobot_densetact.sim import MATERIALS, SimMotor, Trial, World, simulate_trial
 from lerobot_densetact.sim.materials import REFERENCE_SPEED, SLIDE_SPEED, Friction, Stack, sample_params
 from lerobot_densetact.sim.motor import RAD_PER_TICK, rad_to_ticks, ticks_to_rad
 from lerobot_densetact.sim.trial import PHASE_RUB
 
 REAL_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "densetact_real"
-OPEN = (-0.9, 1.8, 0.9, -1.8)
+OPEN = OPEN_POSE_RAD
 FARNEBACK = (0.5, 2, 8, 2, 5, 1.1, 0)
 # a trial with the paper's closing and rub, less idle time around them
 SHORT = dict(rub_duration_s=4.0, idle_s=0.1, open_s=0.2, hold_open_s=0.0)

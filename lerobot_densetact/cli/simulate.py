@@ -27,8 +27,8 @@ from lerobot.utils.feature_utils import build_dataset_frame, combine_feature_dic
 from tqdm import tqdm
 
 from lerobot_densetact.cameras.densetact import DenseTactCameraConfig
-from lerobot_densetact.constants import FPS, VIDEO_BACKEND
-from lerobot_densetact.data.labels import MAX_LAYERS, format_task
+from lerobot_densetact.constants import FPS, MAX_LAYERS, VIDEO_BACKEND
+from lerobot_densetact.data.labels import format_task
 from lerobot_densetact.robots.densetact_gripper import (
     DenseTactGripper,
     DenseTactGripperConfig,

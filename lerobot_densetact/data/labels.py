@@ -8,7 +8,7 @@ module is the only place that writes or parses it. The format has no colon: LeRo
 import re
 from dataclasses import dataclass
 
-MAX_LAYERS = 5  # the paper's classes are 0..3; the simulator goes further for change-detection work
+from lerobot_densetact.constants import MAX_LAYERS
 
 _TASK_RE = re.compile(r"^\s*(\d+)\s+layers?\s+of\s+([a-z][a-z0-9_\-]*)\s*$")
 

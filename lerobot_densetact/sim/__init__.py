@@ -3,16 +3,13 @@
 Plain numpy/OpenCV, no LeRobot imports. See ``docs/simulator.md``.
 """
 
-from .materials import MATERIALS, MAX_LAYERS, Material, TrialParams, sample_params
+from .materials import MATERIALS, Material, TrialParams, sample_params
 from .motor import SimMotor, rad_to_ticks, ticks_to_rad
 from .trial import PHASE_NAMES, Trial, simulate_trial
-from .world import CLOSE_TARGET_RAD, OPEN_POSE_RAD, World
+from .world import World
 
 __all__ = [
-    "CLOSE_TARGET_RAD",
     "MATERIALS",
-    "MAX_LAYERS",
-    "OPEN_POSE_RAD",
     "PHASE_NAMES",
     "Material",
     "SimMotor",

@@ -15,8 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-MAX_LAYERS = 5  # the paper's classes are 0..3; 4 and 5 are its "future work" and are supported here
-
+from lerobot_densetact.constants import MAX_LAYERS
 
 # Rate-and-state friction (Dieterich 1979, Ruina 1983), regularised at zero slip rate (Rice & Ben-Zion 1996):
 #     mu = a asinh(v / (2 V*) exp(psi / a)),   psi = mu0 + b ln(theta V* / D_c),   d theta/dt = 1 - v theta / D_c

@@ -32,12 +32,13 @@ import math
 
 import numpy as np
 
+from lerobot_densetact.constants import MAX_LAYERS, OPEN_POSE_RAD
+
 from .materials import (
     AREA_LOSS_AT_SLIP,
     GEL,
     GEOMETRY,
     MATERIALS,
-    MAX_LAYERS,
     MOTOR,
     REFERENCE_SPEED,
     SLIDE_SPEED,
@@ -58,8 +59,6 @@ from .motor import (
 )
 from .render import SensorRenderer
 
-OPEN_POSE_RAD: tuple[float, float, float, float] = (-0.9, 1.8, 0.9, -1.8)
-CLOSE_TARGET_RAD: tuple[float, float, float, float] = (-0.35, 1.8, 0.35, -1.8)
 SIDES: tuple[str, str] = ("left", "right")
 
 _RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
