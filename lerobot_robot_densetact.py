@@ -1,3 +1,12 @@
-"""Discovery shim: LeRobot imports distributions named ``lerobot_robot_*`` by that exact name."""
+"""Discovery shim: LeRobot imports distributions named ``lerobot_robot_*`` by that exact name.
 
-import lerobot_densetact  # noqa: F401
+Importing it registers the plugin's robot (``densetact_gripper``), camera (``densetact``), teleoperator
+(``densetact_rub``) and policy (``layer_classifier``) with LeRobot, and gives prepared (flow) datasets the
+fast reader (``lerobot_densetact.data.reader.install_fast_reader``), so that stock ``lerobot-train`` is
+not starved by its data loader.
+"""
+
+from lerobot_densetact import cameras, policies, robots, teleoperators  # noqa: F401
+from lerobot_densetact.data.reader import install_fast_reader
+
+install_fast_reader()

@@ -1,13 +1,9 @@
 """Layer detection of thin materials with DenseTact optical tactile fingertips, as a LeRobot plugin.
 
-Importing the package registers its robot (``densetact_gripper``), camera (``densetact``), teleoperator
-(``densetact_rub``) and policy (``layer_classifier``) with LeRobot; the ``lerobot_robot_densetact`` module
-that LeRobot's plugin discovery imports does nothing else. It also gives prepared (flow) datasets a reader
-that is 150 times faster than LeRobot's for their float arrays (see ``data.prepare.install_fast_reader``),
-so that stock ``lerobot-train`` is not starved by its data loader.
+Importing the package loads nothing else: the simulator (``lerobot_densetact.sim``) and the signal
+processing (``lerobot_densetact.tactile``) are plain numpy/OpenCV and import neither torch nor LeRobot,
+so simulator worker processes start light. The registration with LeRobot (robot, camera, teleoperator,
+policy, and the fast reader of prepared datasets) happens in ``lerobot_robot_densetact``, the module that
+LeRobot's plugin discovery imports; importing a subpackage (``lerobot_densetact.policies``, ...)
+registers that part alone.
 """
-
-from . import cameras, policies, robots, teleoperators  # noqa: F401
-from .data.prepare import install_fast_reader
-
-install_fast_reader()

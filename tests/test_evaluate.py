@@ -5,21 +5,22 @@ import shutil
 
 import numpy as np
 import pytest
-from prepared_factory import FixtureSpec, cached_dataset, trained_checkpoint
 
 from lerobot_densetact.cli.evaluate import main
 from lerobot_densetact.constants import STATE_FEATURES
-from lerobot_densetact.evaluate import CheckpointError, load_policy, rub_start, static_grasp_features
+from lerobot_densetact.errors import DenseTactError
+from lerobot_densetact.eval.baseline import rub_start, static_grasp_features
+from lerobot_densetact.eval.checkpoint import load_policy
 
 
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return cached_dataset(tmp_path_factory, "small", FixtureSpec(episodes_per_class=3, frames=20))
+@pytest.fixture
+def root(small_dataset):
+    return small_dataset
 
 
-@pytest.fixture(scope="module")
-def checkpoint(root, tmp_path_factory):
-    return trained_checkpoint(tmp_path_factory, root)
+@pytest.fixture
+def checkpoint(small_checkpoint):
+    return small_checkpoint
 
 
 def test_evaluate_writes_results_figures_and_card(root, checkpoint, tmp_path):
@@ -70,7 +71,7 @@ def test_corrupt_checkpoint_is_a_clear_error(checkpoint, tmp_path, root, capsys)
     bad = tmp_path / "bad"
     shutil.copytree(checkpoint, bad)
     (bad / "model.safetensors").write_bytes(b"not a safetensors file")
-    with pytest.raises(CheckpointError, match="corrupt"):
+    with pytest.raises(DenseTactError, match="corrupt"):
         load_policy(bad)
     argv = [
         f"--policy.path={bad}",
@@ -83,14 +84,12 @@ def test_corrupt_checkpoint_is_a_clear_error(checkpoint, tmp_path, root, capsys)
     assert exit_info.value.code == 2
     assert "corrupt" in capsys.readouterr().err
     (bad / "model.safetensors").unlink()
-    with pytest.raises(CheckpointError, match="no model.safetensors"):
+    with pytest.raises(DenseTactError, match="no model.safetensors"):
         load_policy(bad)
 
 
-def test_inputs_not_in_the_dataset_are_a_clear_error(checkpoint, tmp_path_factory, tmp_path, capsys):
-    noflow = cached_dataset(
-        tmp_path_factory, "noflow", FixtureSpec(episodes_per_class=1, frames=8, with_flow=False)
-    )
+def test_inputs_not_in_the_dataset_are_a_clear_error(checkpoint, noflow_dataset, tmp_path, capsys):
+    noflow = noflow_dataset
     argv = [
         f"--policy.path={checkpoint}",
         "--dataset.repo_id=local/noflow",

@@ -4,12 +4,14 @@ import json
 
 import numpy as np
 import pytest
-from dataset_factory import IMAGE_KEYS, make_recorded_dataset, sensor_frames
+from fixtures.recorded import IMAGE_KEYS, make_recorded_dataset, sensor_frames
 
+from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
 from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, STATE_FEATURES
 from lerobot_densetact.data.labels import format_task, parse_task
-from lerobot_densetact.data.prepare import PrepareError, load_flow_metadata, prepare_dataset
+from lerobot_densetact.data.prepare import load_flow_metadata
 from lerobot_densetact.data.split import load_split
+from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.tactile.flow import flow_sequence
 
 FRAMES = 10
@@ -21,7 +23,9 @@ LABELS = [("cloth", k) for _ in range(3) for k in range(4)]  # 3 episodes per cl
 def prepared(tmp_path_factory):
     base = tmp_path_factory.mktemp("prepare")
     recorded = make_recorded_dataset(base / "rec", labels=LABELS, frames=FRAMES)
-    result = prepare_dataset("local/rec", recorded, method=METHOD, num_workers=2, progress=False)
+    result = prepare(
+        PrepareConfig(DatasetRef("local/rec", recorded), method=METHOD, num_workers=2, progress=False)
+    )
     return recorded, result
 
 
@@ -111,21 +115,31 @@ def test_stats_come_from_train_episodes_only(prepared):
 
 def test_existing_output_is_refused_then_overwritten(prepared, tmp_path):
     recorded, result = prepared
-    with pytest.raises(PrepareError, match="--overwrite=true"):
-        prepare_dataset("local/rec", recorded, method=METHOD, num_workers=1, progress=False)
+    with pytest.raises(DenseTactError, match="--overwrite=true"):
+        prepare(
+            PrepareConfig(DatasetRef("local/rec", recorded), method=METHOD, num_workers=1, progress=False)
+        )
     out = tmp_path / "again"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    with pytest.raises(PrepareError, match="not a LeRobot dataset"):  # never delete a foreign folder
-        prepare_dataset("local/rec", recorded, output_root=out, overwrite=True, method=METHOD, num_workers=1)
+    with pytest.raises(DenseTactError, match="not a LeRobot dataset"):  # never delete a foreign folder
+        prepare(
+            PrepareConfig(
+                DatasetRef("local/rec", recorded),
+                DatasetRef(root=out),
+                method=METHOD,
+                overwrite=True,
+                num_workers=1,
+            )
+        )
     assert (out / "notes.txt").exists()
 
 
 def test_missing_root_and_unknown_method(tmp_path):
-    with pytest.raises(PrepareError, match="does not exist.*--dataset.root"):
-        prepare_dataset("local/nothing", tmp_path / "nothing")
-    with pytest.raises(PrepareError, match="farneback_half"):
-        prepare_dataset("local/nothing", tmp_path / "nothing", method="optical_magic")
+    with pytest.raises(DenseTactError, match="does not exist.*--dataset.root"):
+        prepare(PrepareConfig(DatasetRef("local/nothing", tmp_path / "nothing")))
+    with pytest.raises(DenseTactError, match="farneback_half"):
+        prepare(PrepareConfig(DatasetRef("local/nothing", tmp_path / "nothing"), method="optical_magic"))
 
 
 def test_dataset_without_tactile_cameras_lists_its_features(tmp_path):
@@ -139,8 +153,8 @@ def test_dataset_without_tactile_cameras_lists_its_features(tmp_path):
         ds.add_frame({"observation.state": np.zeros(3, np.float32), "task": format_task("cloth", 1)})
     ds.save_episode()
     ds.finalize()
-    with pytest.raises(PrepareError) as info:
-        prepare_dataset("local/plain", tmp_path / "plain")
+    with pytest.raises(DenseTactError) as info:
+        prepare(PrepareConfig(DatasetRef("local/plain", tmp_path / "plain")))
     assert "observation.images.tactile_left" in str(info.value) and "observation.state" in str(info.value)
 
 
@@ -152,12 +166,14 @@ def test_bad_task_names_episode_and_format_and_image_datasets_work(tmp_path):
         video=False,
         task_override={1: "two layers"},
     )
-    with pytest.raises(PrepareError) as info:
-        prepare_dataset("local/img", rec, num_workers=1, progress=False)
+    with pytest.raises(DenseTactError) as info:
+        prepare(PrepareConfig(DatasetRef("local/img", rec), num_workers=1, progress=False))
     assert "episode 1" in str(info.value) and repr(format_task("cloth", 2)) in str(info.value)
     assert not (tmp_path / "img_flow").exists()
     ok = make_recorded_dataset(tmp_path / "img2", labels=[("paper", 0), ("paper", 3)], frames=3, video=False)
-    result = prepare_dataset("local/img2", ok, method=METHOD, num_workers=1, progress=False)
+    result = prepare(
+        PrepareConfig(DatasetRef("local/img2", ok), method=METHOD, num_workers=1, progress=False)
+    )
     ds = _read(result.root, "local/img2_flow")
     assert ds.num_frames == 6 and ds[1][FLOW_FEATURES["tactile_right"]][0].mean() > 0.3
 
@@ -167,10 +183,10 @@ def test_cli_reports_errors_with_the_fix(tmp_path, capsys):
 
     with pytest.raises(SystemExit) as info:
         main(["--dataset.repo_id=local/x", f"--dataset.root={tmp_path / 'x'}"])
-    assert "does not exist" in str(info.value.code)
+    assert info.value.code == 2 and "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit) as info:
         main(["--dataset.repo_id=local/x", "--method=nope"])
-    assert "farneback" in str(info.value.code)
+    assert info.value.code == 2 and "farneback" in capsys.readouterr().err
 
 
 def test_image_keys_match_the_contract():
@@ -184,7 +200,7 @@ def test_data_files_are_zstd_and_the_fast_reader_returns_the_same_windows(prepar
     import pyarrow.parquet as pq
     import torch
 
-    from lerobot_densetact.data.prepare import use_fast_reader
+    from lerobot_densetact.data.reader import use_fast_reader
 
     _, result = prepared
     files = sorted((result.root / "data").glob("*/*.parquet"))
@@ -210,7 +226,7 @@ def test_data_files_are_zstd_and_the_fast_reader_returns_the_same_windows(prepar
 def test_install_fast_reader_applies_to_datasets_opened_later(prepared, monkeypatch):
     from lerobot.datasets.dataset_reader import DatasetReader
 
-    from lerobot_densetact.data.prepare import FAST_FORMAT, install_fast_reader
+    from lerobot_densetact.data.reader import FAST_FORMAT, install_fast_reader
 
     monkeypatch.setattr(DatasetReader, "_load_hf_dataset", DatasetReader._load_hf_dataset)  # restored after
     install_fast_reader()
@@ -226,7 +242,8 @@ def test_fast_reader_works_in_spawned_dataloader_workers(prepared):
     """lerobot-train's DataLoader workers are spawned: they unpickle the dataset without the plugin."""
     import torch
 
-    from lerobot_densetact.data.prepare import FAST_FORMAT
+    import lerobot_robot_densetact  # noqa: F401  (what LeRobot's plugin discovery imports)
+    from lerobot_densetact.data.reader import FAST_FORMAT
 
     _, result = prepared
     dataset = _read(result.root, delta_timestamps={FLOW_FEATURES["tactile_left"]: [0.0, 0.1, 0.2]})

@@ -8,8 +8,9 @@ import pytest
 from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE
 from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.data.paper_npz import import_paper_npz
-from lerobot_densetact.data.prepare import PrepareError, load_flow_metadata
+from lerobot_densetact.data.prepare import load_flow_metadata
 from lerobot_densetact.data.split import load_split
+from lerobot_densetact.errors import DenseTactError
 
 TRIALS, T = 3, 4
 
@@ -52,7 +53,7 @@ def test_import_writes_a_prepared_dataset(tmp_path):
 
 
 def test_missing_files_say_where_to_get_them(tmp_path):
-    with pytest.raises(PrepareError, match="Zenodo"):
+    with pytest.raises(DenseTactError, match="Zenodo"):
         (tmp_path / "npz").mkdir()
         import_paper_npz(tmp_path / "npz", "cloth", "local/x", tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists()

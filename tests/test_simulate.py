@@ -8,6 +8,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
 from lerobot_densetact.constants import STATE_FEATURES
 from lerobot_densetact.data.labels import parse_task
+from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
 
 SHORT = DenseTactRubConfig(idle_s=0.5, close_steps=40, rub_periods=1, release_s=0.5)
@@ -97,7 +98,7 @@ def test_two_workers_record_the_same_trials_as_one(tmp_path):
 
 def test_existing_root_is_not_overwritten_by_default(tmp_path):
     (tmp_path / "a").mkdir()
-    with pytest.raises(FileExistsError, match="--dataset.overwrite=true"):
+    with pytest.raises(DenseTactError, match="--dataset.overwrite=true"):
         simulate(small(tmp_path / "a"))
 
 

@@ -5,15 +5,8 @@ import subprocess
 
 import pytest
 import torch
+from fixtures.prepared import lerobot_train_command, load_windows, take_rows
 from lerobot.configs import FeatureType, PolicyFeature
-from prepared_factory import (
-    FixtureSpec,
-    cached_dataset,
-    lerobot_train_command,
-    load_windows,
-    take_rows,
-    trained_checkpoint,
-)
 from safetensors.torch import load_file
 
 from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig, LayerClassifierPolicy
@@ -21,16 +14,11 @@ from lerobot_densetact.policies.layer_classifier.model_card import make_model_ca
 from lerobot_densetact.policies.layer_classifier.modeling_layer_classifier import labels_from_tasks
 
 
-@pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return cached_dataset(tmp_path_factory, "small", FixtureSpec(episodes_per_class=3, frames=20))
-
-
-def test_lerobot_train_saves_a_checkpoint_that_loads_and_predicts(root, tmp_path_factory):
+def test_lerobot_train_saves_a_checkpoint_that_loads_and_predicts(small_dataset, small_checkpoint):
     from lerobot.datasets import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    model_dir = trained_checkpoint(tmp_path_factory, root)
+    root, model_dir = small_dataset, small_checkpoint
     log = (model_dir.parents[2] / "train_log.txt").read_text()
     assert "step:6" in log and "n_samples" in log
     policy = LayerClassifierPolicy.from_pretrained(model_dir)
@@ -60,9 +48,9 @@ def test_lerobot_train_saves_a_checkpoint_that_loads_and_predicts(root, tmp_path
     assert "Not evaluated yet" in card
 
 
-def test_push_to_hub_flags_parse_and_card_is_generated(root, tmp_path):
+def test_push_to_hub_flags_parse_and_card_is_generated(small_dataset, tmp_path):
     """--policy.push_to_hub/--policy.repo_id behave as in lerobot-train (no push here: no network)."""
-    cmd = lerobot_train_command(root, tmp_path / "o", "--steps=0", "--policy.push_to_hub=true")
+    cmd = lerobot_train_command(small_dataset, tmp_path / "o", "--steps=0", "--policy.push_to_hub=true")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and "'repo_id' argument missing" in proc.stderr + proc.stdout
     assert LayerClassifierConfig(device="cpu").push_to_hub is False  # the default
@@ -87,8 +75,8 @@ def test_push_to_hub_flags_parse_and_card_is_generated(root, tmp_path):
 def simulated_cloth(tmp_path_factory):
     """32 short simulated cloth trials (8 a class: 1 rub period) through the robot stack, prepared, split
     3/1/4 a class so that 16 trials are held out."""
+    from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
     from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
-    from lerobot_densetact.data.prepare import prepare_dataset
     from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
 
     raw = tmp_path_factory.mktemp("simulated") / "cloth"
@@ -97,9 +85,14 @@ def simulated_cloth(tmp_path_factory):
     simulate(
         SimulateConfig(dataset=dataset, episodes_per_class=8, seed=11, width=128, height=96, teleop=short)
     )
-    fractions = (0.375, 0.125, 0.5)
-    return prepare_dataset(
-        "local/sim_cloth", raw, method="farneback_quarter", fractions=fractions, progress=False
+    fractions = [0.375, 0.125, 0.5]
+    return prepare(
+        PrepareConfig(
+            DatasetRef("local/sim_cloth", raw),
+            method="farneback_quarter",
+            split_fractions=fractions,
+            progress=False,
+        )
     )
 
 

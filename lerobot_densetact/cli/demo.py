@@ -11,6 +11,7 @@ be rerun or changed by hand.
 """
 
 import json
+import logging
 import shlex
 import shutil
 import subprocess
@@ -19,9 +20,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import draccus
-
+from lerobot_densetact.cli.command import run_command
 from lerobot_densetact.constants import VIDEO_BACKEND
+from lerobot_densetact.errors import DenseTactError
 
 MARKER = ".densetact_demo"
 
@@ -59,15 +60,15 @@ def _say(step: str, command: list[str] | None = None) -> None:
 
 
 def demo(cfg: DemoConfig) -> dict:
+    from lerobot_densetact.cli.evaluate import EvaluateConfig, PolicyRef, evaluate
+    from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
     from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
-    from lerobot_densetact.data.prepare import prepare_dataset
     from lerobot_densetact.data.split import load_split
-    from lerobot_densetact.evaluate import EvaluationOptions, evaluate
 
     out = cfg.output_dir.resolve()
     if out.exists():
         if not (out / MARKER).exists():
-            raise FileExistsError(
+            raise DenseTactError(
                 f"{out} exists and was not made by `densetact demo`; choose another --output_dir."
             )
         shutil.rmtree(out)
@@ -110,12 +111,12 @@ def demo(cfg: DemoConfig) -> dict:
             f"--method={cfg.flow_method}",
         ],
     )
-    prepare_dataset(
-        f"local/{name}",
-        raw_root,
-        output_repo_id=f"local/{name}_flow",
-        output_root=flow_root,
-        method=cfg.flow_method,
+    prepare(
+        PrepareConfig(
+            dataset=DatasetRef(f"local/{name}", str(raw_root)),
+            output=DatasetRef(f"local/{name}_flow", str(flow_root)),
+            method=cfg.flow_method,
+        )
     )
     timings["prepare_s"] = time.perf_counter() - start
 
@@ -151,7 +152,13 @@ def demo(cfg: DemoConfig) -> dict:
         "4/4 evaluate",
         ["densetact", "evaluate", f"--policy.path={model}", f"--dataset.repo_id=local/{name}_flow", f"--dataset.root={flow_root}", f"--output_dir={eval_dir}"],
     )  # fmt: skip
-    results = evaluate(str(model), f"local/{name}_flow", flow_root, eval_dir, EvaluationOptions())
+    results = evaluate(
+        EvaluateConfig(
+            policy=PolicyRef(str(model)),
+            dataset=DatasetRef(f"local/{name}_flow", str(flow_root)),
+            output_dir=str(eval_dir),
+        )
+    )
     timings["evaluate_s"] = time.perf_counter() - start
     summary = {
         "results": results,
@@ -189,5 +196,5 @@ def _table(results: dict, timings: dict, model: Path, eval_dir: Path) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    demo(draccus.parse(config_class=DemoConfig, args=argv))
+def main(argv: list[str] | None = None) -> int:
+    return run_command("demo", DemoConfig, demo, argv, log_level=logging.WARNING)

@@ -5,19 +5,19 @@
 
 On the ``test`` split of ``meta/split.json``: one prediction per episode (the window from frame 0, or
 ``--windows=all`` to average windows), accuracy, per-class accuracy, confusion matrix and t-SNE PNGs, a
-static-grasp kNN baseline, ``results.json``; the checkpoint gets ``test_results.json`` and an updated model
-card. See docs/classifier.md and :mod:`lerobot_densetact.evaluate`.
+static-grasp kNN baseline (:mod:`lerobot_densetact.eval.baseline`), ``results.json``; the checkpoint gets
+``test_results.json`` and an updated model card. See docs/classifier.md.
 """
 
 from __future__ import annotations
 
-import logging
-import sys
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
-import draccus
-
+from lerobot_densetact.cli.command import run_command
 from lerobot_densetact.cli.prepare import DatasetRef
+from lerobot_densetact.errors import DenseTactError
 
 
 @dataclass
@@ -47,44 +47,136 @@ class EvaluateConfig:
     device: str = "cpu"
 
 
-def run(cfg: EvaluateConfig) -> dict:
-    from lerobot_densetact.evaluate import EvaluationOptions, evaluate
+def evaluate(cfg: EvaluateConfig) -> dict:
+    """Predict every episode of ``cfg.split``, score the classifier and the baseline, write the figures and
+    ``results.json`` into the output folder; returns the results."""
+    import numpy as np
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.utils.constants import OBS_STATE
+    from tqdm import tqdm
+
+    from lerobot_densetact.constants import NUM_CLASSES
+    from lerobot_densetact.data.labels import parse_task
+    from lerobot_densetact.data.reader import EpisodeReader
+    from lerobot_densetact.data.split import load_split
+    from lerobot_densetact.eval.baseline import static_grasp_baseline, static_grasp_features
+    from lerobot_densetact.eval.checkpoint import load_policy, write_results_beside_checkpoint
+    from lerobot_densetact.eval.metrics import metrics
+    from lerobot_densetact.eval.plots import plot_confusion, plot_tsne
+    from lerobot_densetact.eval.predict import WINDOWS, predict_episode
 
     if not cfg.policy.path:
-        raise ValueError("Give the checkpoint with --policy.path=<.../pretrained_model>.")
+        raise DenseTactError("Give the checkpoint with --policy.path=<.../pretrained_model>.")
     if not cfg.dataset.repo_id:
-        raise ValueError("Give the prepared dataset with --dataset.repo_id=... (and --dataset.root=...).")
-    options = EvaluationOptions(
-        split=cfg.split,
-        windows=cfg.windows,
-        batch_size=cfg.batch_size,
-        knn_k=cfg.knn_k,
-        grasp_frames=cfg.grasp_frames,
-        tsne=cfg.tsne,
-        update_checkpoint=cfg.update_checkpoint,
+        raise DenseTactError("Give the prepared dataset with --dataset.repo_id=... (and --dataset.root=...).")
+    if cfg.windows not in WINDOWS:
+        raise DenseTactError(f"--windows must be one of {WINDOWS}, got {cfg.windows!r}.")
+    policy, pre = load_policy(cfg.policy.path, device=cfg.device)
+    meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root)
+    policy.check_dataset(meta)
+    model_cfg = policy.config
+    root = Path(meta.root)
+    split = load_split(root)
+    if cfg.split not in split:
+        raise DenseTactError(f"{root}/meta/split.json has no {cfg.split!r} split (it has {sorted(split)}).")
+    episodes = sorted(int(e) for e in split[cfg.split])
+    train_eps = sorted(int(e) for e in split.get("train", []))
+    overlap = sorted(set(model_cfg.train_episodes or []) & set(episodes))
+    if overlap:
+        raise DenseTactError(
+            f"Episodes {overlap[:10]} of the {cfg.split!r} split were used for training: evaluate on the "
+            f"dataset the model was trained on with its own split, or on held-out trials."
+        )
+    out_dir = (
+        Path(cfg.output_dir)
+        if cfg.output_dir
+        else Path("outputs/evaluate") / cfg.dataset.repo_id.split("/")[-1]
     )
-    return evaluate(
-        cfg.policy.path, cfg.dataset.repo_id, cfg.dataset.root, cfg.output_dir, options, cfg.device
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    names = list((meta.features.get(OBS_STATE) or {}).get("names") or [])
+    model_keys = [k for k in (model_cfg.input_features or {}) if k in meta.features]
+    has_state = OBS_STATE in meta.features and bool(names)
+    reader = EpisodeReader(root, sorted(set(model_keys) | ({OBS_STATE} if has_state else set())))
+    tasks = {int(i): t for i, t in zip(meta.episodes["episode_index"], meta.episodes["tasks"], strict=True)}
+
+    def task_of(ep: int) -> str:
+        return tasks[ep][0] if isinstance(tasks[ep], list) else tasks[ep]
+
+    labels, preds, probs_all, latents, test_grasp = [], [], [], [], []
+    for ep in tqdm(episodes, desc=f"Evaluating {cfg.split} episodes", unit="episode"):
+        arrays = reader.episode(ep)
+        probs, latent = predict_episode(
+            policy, pre, {k: arrays[k] for k in model_keys}, task_of(ep), cfg.windows, cfg.batch_size
+        )
+        labels.append(parse_task(task_of(ep)).layers)
+        preds.append(int(probs.argmax()))
+        probs_all.append(probs.tolist())
+        latents.append(latent.numpy())
+        if has_state:
+            test_grasp.append(static_grasp_features(arrays[OBS_STATE], names, cfg.grasp_frames))
+
+    labels_np, preds_np = np.asarray(labels), np.asarray(preds)
+    results = {
+        "dataset": cfg.dataset.repo_id,
+        "dataset_root": str(root),
+        "policy_path": str(cfg.policy.path),
+        "split": cfg.split,
+        "windows": cfg.windows,
+        "window": {"n_frames": model_cfg.n_frames, "frame_stride": model_cfg.frame_stride, "start": 0},
+        "episodes": episodes,
+        "labels": labels,
+        "predictions": preds,
+        "probabilities": probs_all,
+        **metrics(labels_np, preds_np),
+    }
+    plot_confusion(
+        results["confusion_matrix"],
+        f"Layer classifier: test accuracy {results['accuracy']:.3f}",
+        out_dir / "confusion_matrix.png",
     )
+    figures = {"confusion_matrix": "confusion_matrix.png"}
+    if cfg.tsne and plot_tsne(
+        np.stack(latents), labels_np, "t-SNE of the classifier's latent", out_dir / "tsne.png"
+    ):
+        figures["tsne"] = "tsne.png"
+
+    if test_grasp and train_eps:
+        train_x, train_y = [], []
+        for ep in tqdm(train_eps, desc="Static-grasp baseline: training episodes", unit="episode"):
+            layers = parse_task(task_of(ep)).layers
+            if layers < NUM_CLASSES:
+                train_x.append(static_grasp_features(reader.episode(ep)[OBS_STATE], names, cfg.grasp_frames))
+                train_y.append(layers)
+        baseline = static_grasp_baseline(train_x, train_y, test_grasp, cfg.knn_k, cfg.grasp_frames)
+        baseline.update(metrics(labels_np, np.asarray(baseline["predictions"])))
+        plot_confusion(
+            baseline["confusion_matrix"],
+            f"Static-grasp kNN: test accuracy {baseline['accuracy']:.3f}",
+            out_dir / "confusion_matrix_baseline.png",
+        )
+        figures["confusion_matrix_baseline"] = "confusion_matrix_baseline.png"
+        if cfg.tsne and plot_tsne(
+            np.stack(test_grasp), labels_np, "t-SNE of static-grasp features", out_dir / "tsne_baseline.png"
+        ):
+            figures["tsne_baseline"] = "tsne_baseline.png"
+        results["baseline"] = baseline
+    results["figures"] = figures
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    if cfg.update_checkpoint:
+        write_results_beside_checkpoint(policy, Path(cfg.policy.path), results)
+    return results
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the evaluation; bad inputs print one clear line and exit with status 2."""
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    cfg = draccus.parse(config_class=EvaluateConfig, args=argv)
-    try:
-        results = run(cfg)
-    except ValueError as err:  # bad inputs: one clear line, no traceback
-        print(f"densetact evaluate: error: {err}", file=sys.stderr)
-        raise SystemExit(2) from err
+def _summary(results: dict) -> str:
     line = (
         f"Test accuracy {results['accuracy']:.4f} ({results['n_correct']}/{results['n_episodes']} episodes)"
     )
     if "baseline" in results:
         line += f"; static-grasp kNN baseline {results['baseline']['accuracy']:.4f}"
-    print(line)
-    return 0
+    return line
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def main(argv: list[str] | None = None) -> int:
+    return run_command("evaluate", EvaluateConfig, evaluate, argv, _summary)
+

@@ -21,17 +21,17 @@ def usage() -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(usage())
-        return
+        return 0
     command, rest = argv[0], argv[1:]
     if command not in COMMANDS:
         print(f"densetact: unknown command {command!r}.\n\n{usage()}", file=sys.stderr)
         raise SystemExit(2)
-    importlib.import_module(f"lerobot_densetact.cli.{command}").main(rest)
+    return importlib.import_module(f"lerobot_densetact.cli.{command}").main(rest)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

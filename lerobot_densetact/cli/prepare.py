@@ -8,19 +8,21 @@ Reads a recorded dataset (lerobot-record or densetact simulate) and writes ``<re
 ``<root>_flow`` (no videos): ``observation.flow.tactile_left`` / ``observation.flow.tactile_right``
 (float32 (2, 96, 128), magnitude and angle), ``observation.state``, ``action``, the tasks, plus
 ``meta/flow.json`` (how the flow was made), ``meta/split.json`` (the split) and ``meta/stats.json`` from
-the train episodes only. See docs/flow.md.
+the train episodes only. The steps are in :mod:`lerobot_densetact.data.prepare`; see docs/flow.md.
 """
 
 from __future__ import annotations
 
-import logging
-import sys
+import os
+import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
-import draccus
-
-from lerobot_densetact.data.split import DEFAULT_SPLIT_SEED
-from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD, FLOW_METHODS
+from lerobot_densetact.cli.command import run_command
+from lerobot_densetact.constants import FLOW_FEATURES
+from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED
+from lerobot_densetact.errors import DenseTactError
+from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD
 
 
 @dataclass
@@ -47,53 +49,109 @@ class PrepareConfig:
     overwrite: bool = False
     # Processes computing flow (default: all CPU cores; 1 computes in the main process).
     num_workers: int | None = None
-    # Seed of the per-class stratified 70/15/15 train/val/test split over episodes.
+    # Seed and train/val/test fractions of the per-class stratified split over episodes.
     split_seed: int = DEFAULT_SPLIT_SEED
-    # Parquet compression of the data files: zstd (default, about 18 percent smaller) or snappy (LeRobot's).
+    split_fractions: list[float] = field(default_factory=lambda: list(DEFAULT_FRACTIONS))
+    # Parquet compression of the data files: zstd (default, smaller; benchmarks/bench_flow.py) or snappy
+    # (LeRobot's).
     compression: str = "zstd"
     # Show a progress bar.
     progress: bool = True
 
 
-def run(cfg: PrepareConfig):
-    from lerobot_densetact.data.prepare import prepare_dataset
+def prepare(cfg: PrepareConfig):
+    """Read the recorded dataset, write the prepared one, return a :class:`PrepareResult` saying where.
 
+    Every input is checked before anything is written; the output is never overwritten unless
+    ``cfg.overwrite``, and a folder that is no dataset never."""
+    import datasets
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from tqdm.auto import tqdm
+
+    from lerobot_densetact.data import checks
+    from lerobot_densetact.data.prepare import (
+        PrepareResult,
+        default_output,
+        finish_prepared,
+        write_flow_dataset,
+    )
+    from lerobot_densetact.data.storage import check_compression
+    from lerobot_densetact.tactile.flow import get_flow_method
+
+    start = time.perf_counter()
     if not cfg.dataset.repo_id:
-        raise SystemExit("densetact prepare: --dataset.repo_id is required (and usually --dataset.root).")
-    return prepare_dataset(
-        cfg.dataset.repo_id,
-        cfg.dataset.root,
-        output_repo_id=cfg.output.repo_id or None,
-        output_root=cfg.output.root,
-        method=cfg.method,
-        overwrite=cfg.overwrite,
-        num_workers=cfg.num_workers,
+        raise DenseTactError("--dataset.repo_id is required (and usually --dataset.root).")
+    try:
+        flow_method = get_flow_method(cfg.method)
+    except ValueError as err:
+        raise DenseTactError(str(err)) from None
+    check_compression(cfg.compression)
+    source_root = checks.resolve_root(cfg.dataset.repo_id, cfg.dataset.root)
+    default_repo, default_root = default_output(
+        cfg.dataset.repo_id, source_root if cfg.dataset.root is not None else None
+    )
+    output_repo_id = cfg.output.repo_id or default_repo
+    output_root = Path(cfg.output.root).expanduser() if cfg.output.root is not None else default_root
+
+    meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=source_root)
+    checks.check_tactile_features(meta.features, source_root)
+    tasks = checks.episode_tasks(meta)
+    layers = checks.episode_layers(tasks)
+    if not tasks:
+        raise DenseTactError(f"The dataset at {source_root} has no episodes. Record some first.")
+    checks.prepare_output(source_root, output_root, cfg.overwrite)
+
+    # LeRobot's per-episode bookkeeping shows a `datasets` progress bar of its own for every episode saved.
+    datasets.disable_progress_bars()
+    workers = (os.cpu_count() or 1) if cfg.num_workers is None else int(cfg.num_workers)
+    with tqdm(
+        total=len(tasks), desc=f"flow ({flow_method.name})", unit="episode", disable=not cfg.progress
+    ) as bar:
+        flow_stats, frame_sizes = write_flow_dataset(
+            meta, source_root, output_repo_id, output_root, flow_method.name, tasks, workers, bar.update
+        )
+    image_features = {s: meta.features[checks.IMAGE_FEATURES[s]] for s in frame_sizes}
+    flow_meta = {
+        **flow_method.to_metadata(),
+        "features": dict(FLOW_FEATURES),
+        "source": {
+            "repo_id": cfg.dataset.repo_id,
+            "root": str(source_root.resolve()),
+            "frames": {s: ft["dtype"] for s, ft in image_features.items()},
+            "frame_size": {s: [list(x) for x in sorted(v)] for s, v in frame_sizes.items()},
+            "video_info": {s: ft.get("info") for s, ft in image_features.items() if ft["dtype"] == "video"},
+        },
+        "seconds": round(time.perf_counter() - start, 2),
+    }
+    split = finish_prepared(
+        output_root,
+        layers,
+        flow_stats,
+        flow_meta,
         split_seed=cfg.split_seed,
+        fractions=cfg.split_fractions,
         compression=cfg.compression,
-        progress=cfg.progress,
+    )
+    return PrepareResult(
+        root=output_root,
+        repo_id=output_repo_id,
+        num_episodes=len(tasks),
+        num_frames=int(sum(int(n) for n in meta.episodes["length"])),
+        method=flow_method.name,
+        split=split,
+        seconds=time.perf_counter() - start,
     )
 
 
-def main(argv: list[str] | None = None) -> None:
-    from lerobot_densetact.data.prepare import PrepareError
-
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    cfg = draccus.parse(config_class=PrepareConfig, args=sys.argv[1:] if argv is None else argv)
-    if cfg.method not in FLOW_METHODS:
-        raise SystemExit(
-            f"densetact prepare: unknown --method={cfg.method!r}; allowed: {', '.join(FLOW_METHODS)}."
-        )
-    try:
-        result = run(cfg)
-    except PrepareError as err:
-        raise SystemExit(f"densetact prepare: {err}") from None
+def _summary(result) -> str:
     split = result.split
-    print(
+    return (
         f"Wrote {result.repo_id} at {result.root}: {result.num_episodes} episodes, {result.num_frames} frames, "
         f"flow method {result.method}, split {len(split['train'])}/{len(split['val'])}/{len(split['test'])} "
         f"train/val/test episodes ({result.seconds:.1f} s)."
     )
 
 
-if __name__ == "__main__":
-    main()
+def main(argv: list[str] | None = None) -> int:
+    return run_command("prepare", PrepareConfig, prepare, argv, _summary)
+

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from queue import Empty
 
-import draccus
 import numpy as np
 from lerobot.configs.video import RGBEncoderConfig
 from lerobot.datasets import LeRobotDataset
@@ -27,8 +26,10 @@ from lerobot.utils.feature_utils import build_dataset_frame, combine_feature_dic
 from tqdm import tqdm
 
 from lerobot_densetact.cameras.densetact import DenseTactCameraConfig
+from lerobot_densetact.cli.command import run_command
 from lerobot_densetact.constants import FPS, MAX_LAYERS, VIDEO_BACKEND
 from lerobot_densetact.data.labels import format_task
+from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.robots.densetact_gripper import (
     DenseTactGripper,
     DenseTactGripperConfig,
@@ -77,16 +78,18 @@ class SimulateConfig:
 
     def __post_init__(self) -> None:
         if self.material not in MATERIALS:
-            raise ValueError(f"Unknown --material={self.material!r}; the simulator has {sorted(MATERIALS)}.")
+            raise DenseTactError(
+                f"Unknown --material={self.material!r}; the simulator has {sorted(MATERIALS)}."
+            )
         if self.episodes_per_class < 1:
-            raise ValueError(f"episodes_per_class must be at least 1, got {self.episodes_per_class}.")
+            raise DenseTactError(f"episodes_per_class must be at least 1, got {self.episodes_per_class}.")
         bad = [k for k in self.layers if not 0 <= k <= MAX_LAYERS]
         if bad or not self.layers:
-            raise ValueError(
+            raise DenseTactError(
                 f"layers must be a non-empty list of counts from 0 to {MAX_LAYERS}, got {self.layers}."
             )
         if self.width <= 0 or self.height <= 0 or self.fps <= 0:
-            raise ValueError(
+            raise DenseTactError(
                 f"width, height and fps must be positive, got {self.width}x{self.height} at {self.fps}."
             )
 
@@ -101,7 +104,7 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     root = Path(cfg.dataset.root) if cfg.dataset.root is not None else HF_LEROBOT_HOME / cfg.dataset.repo_id
     if root.exists():
         if not cfg.dataset.overwrite:
-            raise FileExistsError(
+            raise DenseTactError(
                 f"{root} already exists. Choose another --dataset.root, or pass --dataset.overwrite=true to replace it."
             )
         shutil.rmtree(root)
@@ -263,6 +266,5 @@ def _record_in_parallel(cfg: SimulateConfig, trials, root: Path, workers: int, b
         )
 
 
-def main(argv: list[str] | None = None) -> None:
-    logging.basicConfig(level=logging.WARNING)
-    simulate(draccus.parse(config_class=SimulateConfig, args=argv))
+def main(argv: list[str] | None = None) -> int:
+    return run_command("simulate", SimulateConfig, simulate, argv, log_level=logging.WARNING)

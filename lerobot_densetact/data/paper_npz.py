@@ -19,7 +19,7 @@ NumPy loads each NPZ member whole: importing one class of the cloth data needs a
 
 from __future__ import annotations
 
-import json
+import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,18 +38,12 @@ from lerobot_densetact.constants import (
     TACTILE_RIGHT,
     VIDEO_BACKEND,
 )
+from lerobot_densetact.data.checks import prepare_output
 from lerobot_densetact.data.labels import format_task
-from lerobot_densetact.data.prepare import (
-    FLOW_META_PATH,
-    FLOW_NAMES,
-    PrepareError,
-    PrepareResult,
-    _prepare_output,
-    channel_stats,
-    recompress_data_files,
-    train_only_stats,
-)
-from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED, make_split, write_split
+from lerobot_densetact.data.prepare import FLOW_NAMES, PrepareResult, finish_prepared
+from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED
+from lerobot_densetact.data.stats import channel_stats
+from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.tactile.flow import FLOW_METHODS
 
 NPZ_FILES = {
@@ -64,13 +58,13 @@ def _load(npz_dir: Path, what: str, k: int) -> np.ndarray:
     name, key = NPZ_FILES[what]
     path = npz_dir / name.format(k=k)
     if not path.is_file():
-        raise PrepareError(
+        raise DenseTactError(
             f"Missing {path}. Download the paper's release (Zenodo record 13328677) and pass the folder that "
             f"holds its {name.format(k='<k>')} files."
         )
     with np.load(path) as data:
         if key not in data:
-            raise PrepareError(f"{path} has no array {key!r} (it has {list(data.keys())}).")
+            raise DenseTactError(f"{path} has no array {key!r} (it has {list(data.keys())}).")
         return data[key]
 
 
@@ -89,22 +83,23 @@ def import_paper_npz(
 ) -> PrepareResult:
     """Write the release's trials of ``material`` (``cloth`` or ``paper``) as a prepared dataset at ``root``."""
     from lerobot.datasets import LeRobotDataset
-    from lerobot.datasets.io_utils import write_stats
     from tqdm.auto import tqdm
 
     start = time.perf_counter()
     npz_dir, root = Path(npz_dir).expanduser(), Path(root).expanduser()
     if not npz_dir.is_dir():
-        raise PrepareError(f"NPZ folder {npz_dir} does not exist: pass the folder of the downloaded release.")
+        raise DenseTactError(
+            f"NPZ folder {npz_dir} does not exist: pass the folder of the downloaded release."
+        )
     format_task(material, 0)  # validates the material name
     for k in classes:
         for name, _ in NPZ_FILES.values():
             if not (npz_dir / name.format(k=k)).is_file():
-                raise PrepareError(
+                raise DenseTactError(
                     f"Missing {npz_dir / name.format(k=k)}. Download the paper's release (Zenodo record "
                     f"13328677) and pass the folder that holds its *_{{k}}_layers.npz files."
                 )
-    _prepare_output(npz_dir, root, overwrite)
+    prepare_output(npz_dir, root, overwrite)
     features = {
         "observation.state": {
             "dtype": "float32",
@@ -135,11 +130,11 @@ def import_paper_npz(
                     or arr.shape[3:] != FLOW_SHAPE[1:]
                     or arr.shape[2] != t_len
                 ):
-                    raise PrepareError(
+                    raise DenseTactError(
                         f"{s} flow of class {k} has shape {arr.shape}, expected ({n}, 2, {t_len}, 96, 128)."
                     )
             if wrench.shape[:2] != (n, t_len):
-                raise PrepareError(
+                raise DenseTactError(
                     f"wrench of class {k} has shape {wrench.shape}, expected ({n}, {t_len}, 6)."
                 )
             task = format_task(material, int(k))
@@ -170,16 +165,10 @@ def import_paper_npz(
             del flows, wrench, joint
     except BaseException:
         out.finalize()
-        import shutil
-
         shutil.rmtree(root, ignore_errors=True)
         raise
     out.finalize()
-    recompress_data_files(root, compression)
-    split = make_split(labels, seed=split_seed, fractions=fractions)
-    write_split(root, split)
-    write_stats(train_only_stats(root, split["train"], flow_stats), root)
-    meta = {
+    flow_meta = {
         **FLOW_METHODS["farneback"].to_metadata(),
         "method": "paper_release",
         "description": "Flow as published by the paper's authors (Zenodo record 13328677), computed with their "
@@ -190,12 +179,17 @@ def import_paper_npz(
         "source": {"npz_dir": str(npz_dir.resolve()), "material": material, "classes": list(classes)},
         "missing": {"observation.state": list(CURRENT_FEATURES), "value": 0.0},
         "joints": "commanded positions (what the paper logged), in observation.state and action",
-        "parquet_compression": compression,
-        "stats": "meta/stats.json is computed from the train episodes of meta/split.json only; flow stats "
-        "are per channel (shape (2, 1, 1))",
         "seconds": round(time.perf_counter() - start, 2),
     }
-    (root / FLOW_META_PATH).write_text(json.dumps(meta, indent=2) + "\n")
+    split = finish_prepared(
+        root,
+        labels,
+        flow_stats,
+        flow_meta,
+        split_seed=split_seed,
+        fractions=fractions,
+        compression=compression,
+    )
     return PrepareResult(
         root, repo_id, len(labels), total_frames, "paper_release", split, time.perf_counter() - start
     )

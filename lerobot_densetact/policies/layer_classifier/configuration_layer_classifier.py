@@ -12,8 +12,10 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.utils.constants import OBS_STATE
 
-from lerobot_densetact.constants import NUM_CLASSES
+from lerobot_densetact.constants import FLOW_FEATURES, NUM_CLASSES, TACTILE_LEFT, TACTILE_RIGHT
+from lerobot_densetact.errors import PREPARE_HINT, DenseTactError
 
 from .optim import PeriodicResetAdamConfig
 
@@ -117,21 +119,25 @@ class LayerClassifierConfig(PreTrainedConfig):
         super().__post_init__()
         unknown = [name for name in self.inputs if name not in INPUTS]
         if unknown or not self.inputs:
-            raise ValueError(f"Unknown or empty inputs {unknown or self.inputs}: choose from {list(INPUTS)}.")
+            raise DenseTactError(
+                f"Unknown or empty inputs {unknown or self.inputs}: choose from {list(INPUTS)}."
+            )
         if len(set(self.inputs)) != len(self.inputs):
-            raise ValueError(f"Duplicate inputs in {self.inputs}.")
+            raise DenseTactError(f"Duplicate inputs in {self.inputs}.")
         if self.flow_backbone not in BACKBONES:
-            raise ValueError(f"flow_backbone must be one of {list(BACKBONES)}, got {self.flow_backbone!r}.")
+            raise DenseTactError(
+                f"flow_backbone must be one of {list(BACKBONES)}, got {self.flow_backbone!r}."
+            )
         if self.head not in HEADS:
-            raise ValueError(f"head must be one of {list(HEADS)}, got {self.head!r}.")
+            raise DenseTactError(f"head must be one of {list(HEADS)}, got {self.head!r}.")
         if self.recipe not in RECIPES:
-            raise ValueError(f"recipe must be one of {list(RECIPES)}, got {self.recipe!r}.")
+            raise DenseTactError(f"recipe must be one of {list(RECIPES)}, got {self.recipe!r}.")
         if self.n_frames < 1 or self.frame_stride < 1:
-            raise ValueError("n_frames and frame_stride must be >= 1.")
+            raise DenseTactError("n_frames and frame_stride must be >= 1.")
         if self.num_classes != NUM_CLASSES:
-            raise ValueError(f"num_classes is fixed at {NUM_CLASSES} (0 to {NUM_CLASSES - 1} layers).")
+            raise DenseTactError(f"num_classes is fixed at {NUM_CLASSES} (0 to {NUM_CLASSES - 1} layers).")
         if self.n_obs_steps != 1:
-            raise ValueError("n_obs_steps must be 1: the window is set by n_frames and frame_stride.")
+            raise DenseTactError("n_obs_steps must be 1: the window is set by n_frames and frame_stride.")
 
     @property
     def window_span(self) -> int:
@@ -146,6 +152,18 @@ class LayerClassifierConfig(PreTrainedConfig):
     def uses_state(self) -> bool:
         return WRENCH in self.inputs or JOINTS in self.inputs
 
+    @property
+    def input_keys(self) -> list[str]:
+        """The dataset features that ``inputs`` read: the flow of each sensor used, and the state."""
+        keys = []
+        if FLOW_LEFT in self.inputs or FLOW_ANGLE_LEFT in self.inputs:
+            keys.append(FLOW_FEATURES[TACTILE_LEFT])
+        if FLOW_RIGHT in self.inputs:
+            keys.append(FLOW_FEATURES[TACTILE_RIGHT])
+        if self.uses_state:
+            keys.append(OBS_STATE)
+        return keys
+
     def get_optimizer_preset(self):
         if self.recipe == "paper":
             return PeriodicResetAdamConfig()
@@ -159,14 +177,11 @@ class LayerClassifierConfig(PreTrainedConfig):
         return None
 
     def validate_features(self) -> None:
-        from .modeling_layer_classifier import required_input_keys
-
-        missing = [key for key in required_input_keys(self) if key not in (self.input_features or {})]
+        missing = [key for key in self.input_keys if key not in (self.input_features or {})]
         if missing:
-            raise ValueError(
+            raise DenseTactError(
                 f"The layer classifier's inputs {self.inputs} need the features {missing}, which the "
-                "dataset does not have. Flow features come from `densetact prepare`: run it on the "
-                "recorded dataset and train on the prepared copy."
+                f"dataset does not have. Flow features come from `densetact prepare`: {PREPARE_HINT}."
             )
 
     @property

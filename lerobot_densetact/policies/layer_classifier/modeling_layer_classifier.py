@@ -29,6 +29,8 @@ from lerobot_densetact.constants import (
 )
 from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.data.split import SPLIT_PATH, load_split
+from lerobot_densetact.data.stats import train_only_stats
+from lerobot_densetact.errors import PREPARE_HINT, DenseTactError
 
 from .configuration_layer_classifier import (
     FLOW_ANGLE_LEFT,
@@ -42,19 +44,6 @@ from .configuration_layer_classifier import (
 
 logger = logging.getLogger(__name__)
 
-PREPARE_HINT = "run `densetact prepare` on the recorded dataset and use the prepared copy"
-
-
-def required_input_keys(config: LayerClassifierConfig) -> list[str]:
-    keys = []
-    if FLOW_LEFT in config.inputs or FLOW_ANGLE_LEFT in config.inputs:
-        keys.append(FLOW_FEATURES[TACTILE_LEFT])
-    if FLOW_RIGHT in config.inputs:
-        keys.append(FLOW_FEATURES[TACTILE_RIGHT])
-    if config.uses_state:
-        keys.append(OBS_STATE)
-    return keys
-
 
 def labels_from_tasks(tasks: list[str] | tuple[str, ...] | str) -> Tensor:
     """Class indices (= layer counts) from task strings; an error names the format or the class limit."""
@@ -64,7 +53,7 @@ def labels_from_tasks(tasks: list[str] | tuple[str, ...] | str) -> Tensor:
     for task in tasks:
         label = parse_task(task)
         if label.layers >= NUM_CLASSES:
-            raise ValueError(
+            raise DenseTactError(
                 f"The task {task!r} has {label.layers} layers, but the layer classifier has {NUM_CLASSES} "
                 f"classes: 0 to {NUM_CLASSES - 1} layers. Leave such episodes out (--dataset.episodes)."
             )
@@ -220,7 +209,7 @@ class LayerClassifierModel(nn.Module):
     def _indices(self, names) -> list[int]:
         missing = [n for n in names if n not in self.state_names]
         if missing:
-            raise ValueError(
+            raise DenseTactError(
                 f"observation.state has no entries named {missing} (it has {self.state_names}); the layer "
                 "classifier looks joints and wrench up by name."
             )
@@ -229,7 +218,7 @@ class LayerClassifierModel(nn.Module):
     def tokens(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Per-frame feature vectors (B, T, token_dim) and the valid-frame mask (B, T)."""
         cfg = self.config
-        keys = required_input_keys(cfg)
+        keys = cfg.input_keys
         first = batch[keys[0]]
         ndim = {OBS_STATE: 3}.get(keys[0], 5)
         if first.ndim == ndim - 1:  # a single frame without a time axis
@@ -237,7 +226,9 @@ class LayerClassifierModel(nn.Module):
             first = batch[keys[0]]
         b, t = first.shape[:2]
         if t > cfg.n_frames:
-            raise ValueError(f"The window has {t} frames; this model was built for at most {cfg.n_frames}.")
+            raise DenseTactError(
+                f"The window has {t} frames; this model was built for at most {cfg.n_frames}."
+            )
         pad = torch.zeros(b, t, dtype=torch.bool, device=first.device)
         for key in keys:
             is_pad = batch.get(f"{key}_is_pad")
@@ -301,45 +292,53 @@ class LayerClassifierPolicy(PreTrainedPolicy):
         self._empty_batches = 0
 
     # ---- dataset adoption -------------------------------------------------------------------------
-    def _select_input_features(self, features: dict[str, PolicyFeature]) -> None:
-        """Keep the inputs this model reads; flow is VISUAL so the normalizer leaves it alone."""
-        selected = {}
-        for key in required_input_keys(self.config):
-            if key not in features:
-                if key.startswith("observation.flow."):
-                    raise ValueError(
-                        f"The dataset has no flow feature {key!r} (its features: {sorted(features)}): "
-                        f"{PREPARE_HINT}."
-                    )
-                raise ValueError(
-                    f"The dataset has no {key!r} feature, needed by inputs {self.config.inputs}."
-                )
-            ft = features[key]
-            kind = FeatureType.VISUAL if key.startswith("observation.flow.") else FeatureType.STATE
-            selected[key] = PolicyFeature(type=kind, shape=tuple(ft.shape))
-        self.config.input_features = selected
-
-    def adopt_dataset(self, meta) -> None:
-        cfg = self.config
-        ds_features = meta.features
-        flow_keys = [k for k in FLOW_FEATURES.values() if k in ds_features]
-        if cfg.uses_flow and not flow_keys:
-            raise ValueError(
-                f"The dataset {meta.repo_id!r} has no optical-flow features ({list(FLOW_FEATURES.values())}): "
-                f"{PREPARE_HINT}."
-            )
+    def check_dataset(self, meta) -> None:
+        """A DenseTactError when the dataset ``meta`` cannot feed this model: a feature it reads is missing
+        (flow: the dataset was not prepared), has another shape than the trained model's, or the state is
+        named differently. lerobot-train (through :meth:`adopt_dataset`) and ``densetact evaluate`` both
+        ask this one question."""
         from lerobot.utils.feature_utils import dataset_to_policy_features
 
-        # A trained model's inputs must match the dataset; a fresh one's are all dataset features.
-        previous = {k: v for k, v in (cfg.input_features or {}).items() if k in required_input_keys(cfg)}
-        self._select_input_features(dataset_to_policy_features(ds_features))
-        check_inputs_match(previous, cfg.input_features, where=f"dataset {meta.repo_id!r}")
-        names = list((ds_features.get(OBS_STATE) or {}).get("names") or [])
-        if names and cfg.state_feature_names and list(cfg.state_feature_names) != names:
-            raise ValueError(
-                f"observation.state names differ between the model ({cfg.state_feature_names}) and the "
-                f"dataset ({names})."
+        cfg = self.config
+        features = dataset_to_policy_features(meta.features)
+        missing = [key for key in cfg.input_keys if key not in features]
+        if any(key.startswith("observation.flow.") for key in missing):
+            raise DenseTactError(
+                f"The dataset {meta.repo_id!r} has no optical-flow feature(s) "
+                f"{[k for k in missing if k.startswith('observation.flow.')]}: {PREPARE_HINT}."
             )
+        if missing:
+            raise DenseTactError(
+                f"The dataset {meta.repo_id!r} has no {missing} feature, needed by inputs {cfg.inputs}."
+            )
+        trained = {k: v for k, v in (cfg.input_features or {}).items() if k in cfg.input_keys}
+        check_inputs_match(trained, features, where=f"dataset {meta.repo_id!r}")
+        names = list((meta.features.get(OBS_STATE) or {}).get("names") or [])
+        if cfg.uses_state and cfg.state_feature_names and list(cfg.state_feature_names) != names:
+            raise DenseTactError(
+                f"observation.state of {meta.repo_id!r} is named {names}, the model was trained on "
+                f"{cfg.state_feature_names}."
+            )
+
+    def _select_input_features(self, features: dict[str, PolicyFeature]) -> None:
+        """Keep the inputs this model reads (``validate_features`` names any that are missing); flow is
+        VISUAL so the normalizer leaves it alone."""
+        self.config.input_features = {
+            key: PolicyFeature(
+                type=FeatureType.VISUAL if key.startswith("observation.flow.") else FeatureType.STATE,
+                shape=tuple(features[key].shape),
+            )
+            for key in self.config.input_keys
+            if key in features
+        }
+
+    def adopt_dataset(self, meta) -> None:
+        from lerobot.utils.feature_utils import dataset_to_policy_features
+
+        cfg = self.config
+        self.check_dataset(meta)
+        self._select_input_features(dataset_to_policy_features(meta.features))
+        names = list((meta.features.get(OBS_STATE) or {}).get("names") or [])
         if names:
             cfg.state_feature_names = names
         root = Path(meta.root)
@@ -347,7 +346,7 @@ class LayerClassifierPolicy(PreTrainedPolicy):
         if split_path.is_file():
             split = load_split(root)
             if cfg.train_split not in split:
-                raise ValueError(f"{split_path} has no {cfg.train_split!r} list (keys: {sorted(split)}).")
+                raise DenseTactError(f"{split_path} has no {cfg.train_split!r} list (keys: {sorted(split)}).")
             cfg.train_episodes = sorted(int(i) for i in split[cfg.train_split])
             cfg.holdout_episodes = sorted(int(i) for i in split.get(cfg.holdout_split, []))
         else:
@@ -471,7 +470,7 @@ def check_inputs_match(expected: dict, actual: dict, where: str) -> None:
             )
     if problems:
         hint = f" ({PREPARE_HINT})" if any("observation.flow." in p for p in problems) else ""
-        raise ValueError(f"The model's inputs do not match the {where}: " + "; ".join(problems) + hint)
+        raise DenseTactError(f"The model's inputs do not match the {where}: " + "; ".join(problems) + hint)
 
 
 def check_window_fits(config: LayerClassifierConfig, lengths: dict[int, int]) -> None:
@@ -480,7 +479,7 @@ def check_window_fits(config: LayerClassifierConfig, lengths: dict[int, int]) ->
     short = {ep: n for ep, n in lengths.items() if n < config.window_span}
     if short:
         listed = ", ".join(f"{ep} ({n} frames)" for ep, n in sorted(short.items())[:10])
-        raise ValueError(
+        raise DenseTactError(
             f"pad_windows is off but {len(short)} episode(s) are shorter than the window of "
             f"{config.window_span} frames (n_frames={config.n_frames}, frame_stride={config.frame_stride}): "
             f"{listed}. Use a shorter window, or --policy.pad_windows=true."
@@ -488,33 +487,12 @@ def check_window_fits(config: LayerClassifierConfig, lengths: dict[int, int]) ->
 
 
 def replace_state_stats(meta, episodes: list[int]) -> None:
-    """Recompute ``observation.state`` stats from ``episodes`` only, in place in ``meta.stats``.
+    """Replace ``observation.state``'s stats in ``meta.stats`` by those of ``episodes`` only, in place.
 
-    LeRobot's prepared stats cover every episode, test ones included; lerobot-train builds the normalizer
-    from ``dataset.meta.stats`` after building the policy, so replacing them here keeps test data out of
-    the normalisation too.
-    """
-    import pyarrow.dataset as pads
-
-    table = pads.dataset(Path(meta.root) / "data", format="parquet").to_table(
-        columns=["episode_index", OBS_STATE]
-    )
-    ep = table.column("episode_index").to_numpy()
-    mask = np.isin(ep, np.asarray(episodes))
-    if not mask.any():
-        return
-    values = np.stack(table.column(OBS_STATE).to_numpy(zero_copy_only=False)[mask]).astype(np.float64)
+    lerobot-train builds the normalizer from ``dataset.meta.stats`` after building the policy, so replacing
+    them here keeps test data out of the normalisation even for a split other than the one the dataset's
+    stats were prepared with."""
     old = meta.stats[OBS_STATE]
-    new = {
-        "mean": values.mean(0),
-        "std": values.std(0),
-        "min": values.min(0),
-        "max": values.max(0),
-        "count": np.array([len(values)]),
-    }
-    for key in list(old):
-        if key.startswith("q") and key[1:].isdigit():
-            new[key] = np.quantile(values, int(key[1:]) / 100, axis=0)
+    new = train_only_stats(meta.root, episodes, keys=[OBS_STATE])[OBS_STATE]
     for key, value in new.items():
-        dtype = np.asarray(old.get(key, value)).dtype
-        old[key] = np.asarray(value).astype(dtype)
+        old[key] = np.asarray(value).astype(np.asarray(old.get(key, value)).dtype)

@@ -1,0 +1,40 @@
+"""How every ``densetact`` command runs: LeRobot-style flags parsed into the command's config dataclass,
+the command's function called with the whole config, and bad input reported the same way everywhere."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import draccus
+
+from lerobot_densetact.errors import DenseTactError
+
+EXIT_BAD_INPUT = 2  # as argparse exits on a bad flag
+
+
+def run_command(
+    name: str,
+    config_class: type,
+    command: Callable[[Any], Any],
+    argv: list[str] | None,
+    summary: Callable[[Any], str] | None = None,
+    log_level: int = logging.INFO,
+) -> int:
+    """Parse ``argv`` into ``config_class``, run ``command(cfg)``, print ``summary(result)``, return 0.
+
+    A :class:`DenseTactError` (raised while parsing, in a config's ``__post_init__``, or by the command)
+    becomes one line on stderr, ``densetact <name>: error: <what is wrong and how to fix it>``, and exit
+    status 2: the message is the help, a traceback would bury it."""
+    logging.basicConfig(level=log_level, format="%(levelname)s %(message)s")
+    try:
+        cfg = draccus.parse(config_class=config_class, args=sys.argv[1:] if argv is None else argv)
+        result = command(cfg)
+    except DenseTactError as err:
+        print(f"densetact {name}: error: {err}", file=sys.stderr)
+        raise SystemExit(EXIT_BAD_INPUT) from None
+    if summary is not None:
+        print(summary(result))
+    return 0

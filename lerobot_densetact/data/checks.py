@@ -1,0 +1,103 @@
+"""What a dataset must be before a step reads or writes it: each check raises a DenseTactError that names
+the problem and the fix, before anything is written or deleted."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from lerobot_densetact.constants import TACTILE_SENSORS
+from lerobot_densetact.data.labels import format_task, parse_task
+from lerobot_densetact.errors import DenseTactError
+
+IMAGE_FEATURES: dict[str, str] = {sensor: f"observation.images.{sensor}" for sensor in TACTILE_SENSORS}
+
+
+def resolve_root(repo_id: str, root: str | Path | None) -> Path:
+    """The local folder of a recorded dataset (``$HF_LEROBOT_HOME/<repo_id>`` by default)."""
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    path = Path(root).expanduser() if root is not None else Path(HF_LEROBOT_HOME) / repo_id
+    if not path.exists():
+        raise DenseTactError(
+            f"Dataset root {path} does not exist. Pass --dataset.root=<folder of the recorded dataset> "
+            f"(the folder that holds meta/info.json, as written by lerobot-record or densetact simulate)."
+        )
+    if not (path / "meta" / "info.json").is_file():
+        raise DenseTactError(
+            f"{path} is not a LeRobot dataset (no meta/info.json). Pass --dataset.root=<folder of the "
+            f"recorded dataset>, the folder that holds meta/info.json."
+        )
+    return path
+
+
+def check_tactile_features(features: dict, root: Path) -> None:
+    missing = [key for key in IMAGE_FEATURES.values() if key not in features]
+    if missing:
+        raise DenseTactError(
+            f"The dataset at {root} has no tactile camera feature(s) {missing}. Its features are: "
+            f"{sorted(features)}. Record with the DenseTact gripper (cameras named "
+            f"{list(TACTILE_SENSORS)}) so that the dataset holds {list(IMAGE_FEATURES.values())}."
+        )
+    for key in IMAGE_FEATURES.values():
+        if features[key]["dtype"] not in ("video", "image"):
+            raise DenseTactError(
+                f"Feature {key} of {root} has dtype {features[key]['dtype']!r}, not video/image."
+            )
+
+
+def episode_tasks(meta) -> dict[int, str]:
+    """Episode index -> its task string; an error when an episode has none or several."""
+    out = {}
+    for row in meta.episodes:
+        tasks = list(row["tasks"])
+        if len(tasks) != 1:
+            raise DenseTactError(
+                f"Episode {row['episode_index']} has tasks {tasks}; each episode needs exactly one task, "
+                f"its label, like {format_task('cloth', 2)!r}."
+            )
+        out[int(row["episode_index"])] = tasks[0]
+    return out
+
+
+def episode_layers(tasks: dict[int, str]) -> dict[int, int]:
+    """Episode index -> layer count, parsed from the tasks; the error names every bad episode."""
+    layers, bad, reason = {}, [], ""
+    for ep, task in sorted(tasks.items()):
+        try:
+            layers[ep] = parse_task(task).layers
+        except ValueError as err:
+            bad.append(f"episode {ep}: {task!r}")
+            reason = reason or str(err)
+    if bad:
+        example = format_task("cloth", 2)
+        raise DenseTactError(
+            f"Cannot read the layer label of {len(bad)} episode(s): {'; '.join(bad[:10])}"
+            f"{' ...' if len(bad) > 10 else ''}. {reason} Labels are written by "
+            f"lerobot_densetact.data.labels.format_task; re-record those episodes with "
+            f"--dataset.single_task='{example}' (the right material and count), or fix meta/tasks.parquet."
+        )
+    return layers
+
+
+def prepare_output(source_root: Path, output_root: Path, overwrite: bool) -> None:
+    """Make room for a new dataset at ``output_root``: refuse the source itself, an existing dataset
+    without ``overwrite``, and any folder that is not a dataset (never deleted, even with ``overwrite``)."""
+    src, out = source_root.resolve(), output_root.expanduser().resolve()
+    if out == src or src in out.parents:
+        raise DenseTactError(
+            f"The output {out} is the recorded dataset or inside it. Choose another --output.root."
+        )
+    if not out.exists():
+        return
+    if not overwrite:
+        raise DenseTactError(
+            f"The output {out} already exists. Pass --overwrite=true to replace it, or choose another "
+            f"--output.root."
+        )
+    if any(out.iterdir()) and not (out / "meta" / "info.json").is_file():
+        raise DenseTactError(
+            f"The output {out} exists and is not a LeRobot dataset; not deleting it even with "
+            f"--overwrite=true. Choose another --output.root."
+        )
+    shutil.rmtree(out)

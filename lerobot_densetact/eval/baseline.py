@@ -1,0 +1,61 @@
+"""The static-grasp baseline, in the manner of the ReSkin work (Tirumala et al. 2022): kNN on joints +
+wrench averaged over the frames just before the rub starts (the settled grasp), fitted on the training
+episodes. It answers the question the paper asks: does the dynamic rub tell more than a static grasp?
+
+The rub start is detected from the data, never from the label: the first frame where the distal joints
+have moved more than a quarter of their largest excursion from the closed pose; when the distal joints
+never move, the end of closing (the proximal joints' speed falls below 10% of its peak) is used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lerobot_densetact.constants import POSITION_FEATURES, WRENCH_FEATURES
+
+DISTAL = ("left_distal.pos", "right_distal.pos")
+PROXIMAL = ("left_proximal.pos", "right_proximal.pos")
+
+
+def rub_start(state: np.ndarray, names: list[str]) -> int:
+    """The frame where the rub starts, from the joints (see the module docstring)."""
+    distal = state[:, [names.index(n) for n in DISTAL]]
+    excursion = np.abs(distal - distal[0]).max(axis=1)
+    if excursion.max() > 1e-3:
+        return int(np.argmax(excursion > 0.25 * excursion.max()))
+    proximal = state[:, [names.index(n) for n in PROXIMAL]]
+    speed = np.abs(np.diff(proximal, axis=0)).sum(axis=1)
+    if speed.max() <= 0:
+        return 0
+    peak = int(np.argmax(speed))
+    slow = np.flatnonzero(speed[peak:] < 0.1 * speed.max())
+    return int(peak + slow[0] + 1) if slow.size else len(state) - 1
+
+
+def static_grasp_features(state: np.ndarray, names: list[str], n_frames: int = 5) -> np.ndarray:
+    """Joints + wrench averaged over the ``n_frames`` frames before the rub starts."""
+    t = rub_start(state, names)
+    lo, hi = max(0, t - n_frames), max(1, t)
+    cols = [names.index(n) for n in (*POSITION_FEATURES, *WRENCH_FEATURES)]
+    return state[lo:hi, cols].mean(axis=0)
+
+
+def fit_static_grasp_knn(train_x: np.ndarray, train_y: np.ndarray, k: int):
+    """The baseline's classifier: kNN on standardised static-grasp features (k at most the train size)."""
+    from sklearn.neighbors import KNeighborsClassifier
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    k = max(1, min(k, len(train_x)))
+    return make_pipeline(StandardScaler(), KNeighborsClassifier(n_neighbors=k)).fit(train_x, train_y), k
+
+
+def static_grasp_baseline(
+    train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, k: int, grasp_frames: int
+) -> dict:
+    """Fit the kNN on the training episodes' static-grasp features and predict the test episodes."""
+    knn, k = fit_static_grasp_knn(np.asarray(train_x), np.asarray(train_y), k)
+    return {
+        "method": f"kNN (k={k}) on joints + wrench averaged over the {grasp_frames} frames before the rub",
+        "predictions": knn.predict(np.asarray(test_x)).tolist(),
+    }

@@ -1,0 +1,61 @@
+"""One prediction per episode from a trained classifier, with LeRobot's window layout.
+
+By default the prediction comes from the window that starts at the episode's frame 0 (the grasp and the
+rub, as in the paper, where a trial is one window); ``windows="all"`` averages the class probabilities of
+windows starting every ``n_frames // 2`` frames instead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+WINDOWS = ("first", "all")
+
+
+def window(arrays: dict[str, np.ndarray], start: int, n_frames: int, stride: int) -> dict[str, torch.Tensor]:
+    """One window (1, n_frames, ...) from ``start`` with LeRobot's layout: past the end, the last frame
+    repeated and ``<key>_is_pad`` true."""
+    length = len(next(iter(arrays.values())))
+    idx = start + stride * np.arange(n_frames)
+    pad = idx >= length
+    idx = np.minimum(idx, length - 1)
+    out: dict[str, torch.Tensor] = {}
+    for key, arr in arrays.items():
+        out[key] = torch.from_numpy(arr[idx]).unsqueeze(0)
+        out[f"{key}_is_pad"] = torch.from_numpy(pad).unsqueeze(0)
+    return out
+
+
+def window_starts(length: int, config, windows: str = "first") -> list[int]:
+    """Where the windows of an episode of ``length`` frames start."""
+    if windows == "first":
+        return [0]
+    hop = max(1, config.n_frames // 2)
+    last = max(0, length - config.window_span)
+    return list(range(0, last + 1, hop))
+
+
+def predict_episode(
+    policy,
+    preprocessor,
+    arrays: dict[str, np.ndarray],
+    task: str,
+    windows: str = "first",
+    batch_size: int = 4,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The class probabilities (4,) and the latent (embed_dim,) of one episode, averaged over its windows.
+
+    ``arrays``: the episode's model inputs (frames first), e.g. from :class:`~lerobot_densetact.data.reader.EpisodeReader`.
+    ``task`` only travels through the preprocessor as LeRobot's batches carry it; the model never reads it."""
+    cfg = policy.config
+    starts = window_starts(len(next(iter(arrays.values()))), cfg, windows)
+    p_sum, z_sum = 0.0, 0.0
+    for i in range(0, len(starts), batch_size):
+        chunk = [window(arrays, s, cfg.n_frames, cfg.frame_stride) for s in starts[i : i + batch_size]]
+        batch = {k: torch.cat([c[k] for c in chunk]) for k in chunk[0]}
+        batch["task"] = [task] * len(chunk)
+        batch = preprocessor(batch)
+        p_sum = p_sum + policy.predict_layers(batch).sum(0).cpu()
+        z_sum = z_sum + policy.embed(batch).sum(0).cpu()
+    return p_sum / len(starts), z_sum / len(starts)
