@@ -179,4 +179,3 @@ def _summary(results: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     return run_command("evaluate", EvaluateConfig, evaluate, argv, _summary)
-

@@ -154,4 +154,3 @@ def _summary(result) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     return run_command("prepare", PrepareConfig, prepare, argv, _summary)
-
