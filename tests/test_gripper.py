@@ -216,6 +216,16 @@ def test_missing_serial_port_lists_the_ports_there_are(tmp_path):
         robot.connect()
 
 
+def test_on_a_serial_port_nothing_is_simulated(tmp_path):
+    cfg = gripper_config(tmp_path)
+    cfg.port, cfg.sim = "/dev/ttyDOESNOTEXIST", DenseTactSimConfig()
+    robot = DenseTactGripper(cfg)
+    assert robot.sim is None and robot.bus.port == "/dev/ttyDOESNOTEXIST"
+    assert "OpenRB-150" in robot.backend.bus_advice() and robot.backend.describe_bus() == ""
+    # the sensors open their own V4L2 devices when they connect
+    assert all(robot.cameras[name]._injected_source is None for name in ("tactile_left", "tactile_right"))
+
+
 def test_a_silent_motor_is_named(tmp_path):
     robot = DenseTactGripper(gripper_config(tmp_path))
     robot.sim.bus.plugged = {0, 1, 3}  # right_proximal's cable is out

@@ -5,6 +5,10 @@ The world follows a clock. With the wall clock it runs in real time, as hardware
 recorder can make simulated time advance exactly one frame per frame, faster than real time and
 reproducibly. Every access (a bus packet, a frame) first brings the world up to the clock, under one lock,
 so that the order in which threads look at the world cannot change what they see.
+
+A session is also what the gripper driver is attached to in simulation: it has the methods of
+``lerobot_densetact.robots.densetact_gripper.backend.GripperBackend``, so the robot takes it in place of the
+hardware and knows nothing else of the simulator.
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ import threading
 import time
 
 import numpy as np
+
+from lerobot_densetact.constants import TACTILE_LEFT, TACTILE_RIGHT
 
 from .virtual_dynamixel import (
     VirtualDynamixelBus,
@@ -34,6 +40,8 @@ _COPIED_SETTINGS = (
     "current_limit",
     "goal_current",
 )
+# The world's name for each fingertip.
+_SIDES = {TACTILE_LEFT: "left", TACTILE_RIGHT: "right"}
 
 
 class SimSession:
@@ -74,6 +82,11 @@ class SimSession:
     @property
     def port(self) -> str:
         return self.bus.port
+
+    @property
+    def sim(self) -> SimSession:
+        """The handle a recorder drives the clock and the trials with (``robot.sim``)."""
+        return self
 
     def attach_driver(self, port_handler) -> None:
         """Fit the timing of a ROBOTIS SDK ``PortHandler`` opened on :attr:`port` to this session's clock.
@@ -127,14 +140,36 @@ class SimSession:
                 after.goal_position = int(after.present_position)
                 device.motor = after
 
-    def plug_only(self, index: int | None) -> None:
-        """Cable only motor ``index`` (bus order) to the board, as `lerobot-setup-motors` asks a person to;
-        None plugs them all back."""
+    def plug_only(self, motor_index: int | None) -> None:
+        """Cable only motor ``motor_index`` (bus order) to the board, as `lerobot-setup-motors` asks a person
+        to; None plugs them all back."""
         with self.lock:
-            self.bus.plugged = None if index is None else {index}
+            self.bus.plugged = None if motor_index is None else {motor_index}
 
-    def frame_source(self, side: str, fps: float, with_wrench: bool) -> SimFrameSource:
-        return SimFrameSource(self, side, fps, with_wrench)
+    def frame_source(self, sensor: str, fps: float) -> SimFrameSource:
+        """The fingertip ``sensor`` (``tactile_left`` or ``tactile_right``); the left one, the calibrated
+        sensor, also gives its wrench."""
+        return SimFrameSource(self, _SIDES[sensor], fps, with_wrench=sensor == TACTILE_LEFT)
+
+    def before_observation(self) -> None:
+        """Video encoding may have made the recording thread real-time (see ``leave_realtime_scheduling``)."""
+        leave_realtime_scheduling()
+
+    def describe_bus(self) -> str:
+        return self.bus.describe()
+
+    def bus_advice(self) -> str:
+        """A failed transaction here is the virtual bus's fault, not the wiring's: say which way."""
+        if self.lockstep:
+            return (
+                f"This is the simulator, in lockstep, where replies have no deadline, so the virtual bus itself "
+                f"failed ({self.bus.describe()}); please report it."
+            )
+        return (
+            f"This is the simulator following the wall clock, where each reply is due in real time: the virtual "
+            f"bus, a thread of this process, got too little CPU ({self.bus.describe()}). Free the CPU or use "
+            "smaller tactile images; `densetact simulate` records in lockstep, with no deadline."
+        )
 
     def close(self) -> None:
         with self.ticked:

@@ -4,6 +4,9 @@ Positions are in degrees, with 0 at the joint's zero of the paper's kinematics (
 Closing is force-limited in the robot, not in the script that commands it: once the calibrated sensor feels
 ``grasp_force_threshold`` the proximal joints close no further, whatever they are told, so where the grasp
 stops depends on the stack between the fingers and nothing else.
+
+The same code drives the real gripper and the simulator: what differs between them is the backend
+(:mod:`.backend`) chosen from the config.
 """
 
 import logging
@@ -26,6 +29,7 @@ from lerobot_densetact.constants import (
     CURRENT_FEATURES,
     JOINTS,
     MOTOR_IDS,
+    OPEN_POSE_RAD,
     POSITION_FEATURES,
     TACTILE_LEFT,
     TACTILE_RIGHT,
@@ -33,14 +37,15 @@ from lerobot_densetact.constants import (
 )
 from lerobot_densetact.protocol import ForceStop, StepSampler
 
+from .backend import make_backend
 from .config_densetact_gripper import SIM_PORT, DenseTactGripperConfig
 
 logger = logging.getLogger(__name__)
 T = TypeVar("T")
 
-# The paper's open pose (rad), which is also the pose calibration asks for: the fingers are easy to put
-# there by hand (each finger against its open stop), and it fixes the joint zeros of the kinematics.
-OPEN_POSE_RAD = {"left_proximal": -0.9, "left_distal": 1.8, "right_proximal": 0.9, "right_distal": -1.8}
+# The paper's open pose (rad) is also the pose calibration asks for: the fingers are easy to put there by
+# hand (each finger against its open stop), and it fixes the joint zeros of the kinematics.
+CALIBRATION_POSE_RAD = dict(zip(JOINTS, OPEN_POSE_RAD, strict=True))
 # Which way each proximal joint turns to close (the paper closes from -0.9 toward -0.35 and 0.9 to 0.35).
 CLOSING_SIGN = {"left_proximal": 1.0, "right_proximal": -1.0}
 TICKS_PER_TURN = 4096
@@ -63,48 +68,34 @@ class DenseTactGripper(Robot):
     def __init__(self, config: DenseTactGripperConfig):
         super().__init__(config)
         self.config = config
-        self.sim = None
-        port = config.port
-        sources = {TACTILE_LEFT: None, TACTILE_RIGHT: None}
-        if config.port == SIM_PORT:
-            from lerobot_densetact.sim.session import SimSession
-
-            self.sim = SimSession(
-                config.sim.material,
-                config.sim.layers,
-                config.sim.seed,
-                width=config.tactile_left.width,
-                height=config.tactile_left.height,
-                physics_hz=config.sim.physics_hz,
-                lockstep=config.sim.lockstep,
-                factory_new=config.sim.factory_new,
-            )
-            port = self.sim.port
-            sources = {
-                TACTILE_LEFT: self.sim.frame_source("left", config.tactile_left.fps, with_wrench=True),
-                TACTILE_RIGHT: self.sim.frame_source("right", config.tactile_right.fps, with_wrench=False),
-            }
+        self.backend = make_backend(config)
+        # The simulator's clock and trials, for the scripts that drive them (`densetact simulate`); None on
+        # hardware.
+        self.sim = self.backend.sim
         self.bus = DynamixelMotorsBus(
-            port=port,
+            port=self.backend.port,
             motors={joint: Motor(MOTOR_IDS[joint], "xl330-m288", MotorNormMode.DEGREES) for joint in JOINTS},
             calibration=self.calibration,
         )
-        if self.sim is not None:  # reply timeouts for the simulator's clock (none in lockstep)
-            self.sim.attach_driver(self.bus.port_handler)
+        self.backend.attach_driver(self.bus.port_handler)
         # The fingertips are cameras too, so that LeRobot's tools (image writer threads, video encoding)
         # treat them as such.
         self.cameras = {
-            TACTILE_LEFT: DenseTactCamera(config.tactile_left, sources[TACTILE_LEFT]),
-            TACTILE_RIGHT: DenseTactCamera(config.tactile_right, sources[TACTILE_RIGHT]),
+            TACTILE_LEFT: DenseTactCamera(
+                config.tactile_left, self.backend.frame_source(TACTILE_LEFT, config.tactile_left.fps)
+            ),
+            TACTILE_RIGHT: DenseTactCamera(
+                config.tactile_right, self.backend.frame_source(TACTILE_RIGHT, config.tactile_right.fps)
+            ),
             **make_cameras_from_configs(config.cameras),
         }
-        # The force stop rule of the trial protocol, fed one reading per closing step on the session's clock
+        # The force stop rule of the trial protocol, fed one reading per closing step on the backend's clock
         # (the simulator's, which stands still between lockstep frames, or the wall clock).
         self._force_stop = ForceStop(
             config.grasp_force_threshold, config.grasp_force_window, config.grasp_force_stop
         )
         self._force_steps = StepSampler(config.grasp_force_step_s)
-        self._clock: Callable[[], float] = self.sim.now if self.sim is not None else time.perf_counter
+        self._clock: Callable[[], float] = self.backend.now
         self.grasp_force_n: float | None = None  # the value the rule judged when the hold began
         self._last_goal: dict[str, float] = {}
         self.grasp_hold: dict[str, float] | None = None  # proximal goals frozen at the force threshold
@@ -170,9 +161,10 @@ class DenseTactGripper(Robot):
         except RuntimeError as e:
             missing = [j for j in JOINTS if f"  - {MOTOR_IDS[j]} " in str(e)]
             named = ", ".join(f"{j} (ID {MOTOR_IDS[j]})" for j in missing) or "see below"
-            sim = f" ({self.sim.bus.describe()})" if self.sim is not None else ""
+            seen = self.backend.describe_bus()
+            seen = f" ({seen})" if seen else ""
             raise ConnectionError(
-                f"Motor(s) not answering on {self.config.port!r}{sim}: {named}. Check the cable to that motor "
+                f"Motor(s) not answering on {self.config.port!r}{seen}: {named}. Check the cable to that motor "
                 f"and its ID and baud rate (`lerobot-setup-motors --robot.type=densetact_gripper`).\n{e}"
             ) from e
 
@@ -201,12 +193,12 @@ class DenseTactGripper(Robot):
         self.bus.disable_torque()
         for joint in JOINTS:
             self.bus.write("Homing_Offset", joint, 0)
-        pose = ", ".join(f"{j} {math.degrees(a):+.1f} deg" for j, a in OPEN_POSE_RAD.items())
+        pose = ", ".join(f"{j} {math.degrees(a):+.1f} deg" for j, a in CALIBRATION_POSE_RAD.items())
         input(f"Open both fingers against their open stops ({pose}) and press ENTER...")
         raw = self.bus.sync_read("Present_Position", normalize=False)
         self.calibration = {}
         for joint in JOINTS:
-            target = TICKS_PER_TURN // 2 + round(OPEN_POSE_RAD[joint] * TICKS_PER_TURN / (2 * math.pi))
+            target = TICKS_PER_TURN // 2 + round(CALIBRATION_POSE_RAD[joint] * TICKS_PER_TURN / (2 * math.pi))
             self.calibration[joint] = MotorCalibration(
                 id=MOTOR_IDS[joint],
                 drive_mode=0,
@@ -240,20 +232,15 @@ class DenseTactGripper(Robot):
     def setup_motors(self) -> None:
         for joint in reversed(JOINTS):
             input(f"Connect the controller board to the '{joint}' motor only and press enter.")
-            if self.sim is not None:  # the simulator's stand-in for the person replugging the cable
-                self.sim.plug_only(JOINTS.index(joint))
+            self.backend.plug_only(JOINTS.index(joint))
             self.bus.setup_motor(joint)
             print(f"'{joint}' motor id set to {self.bus.motors[joint].id}")
-        if self.sim is not None:
-            self.sim.plug_only(None)
+        self.backend.plug_only(None)
 
     @check_if_not_connected
     def get_observation(self) -> RobotObservation:
         obs: RobotObservation = {}
-        if self.sim is not None:  # video encoding may have made this thread real-time (see the function)
-            from lerobot_densetact.sim.virtual_dynamixel import leave_realtime_scheduling
-
-            leave_realtime_scheduling()
+        self.backend.before_observation()
         self._check_motor_faults()
         positions = self._sync_read("Present_Position")
         currents = self._sync_read("Present_Current", normalize=False)
@@ -291,26 +278,11 @@ class DenseTactGripper(Robot):
             except (ConnectionError, IndexError) as e:
                 if attempt == BUS_RETRIES:
                     raise ConnectionError(
-                        f"{what} from the gripper failed {attempt + 1} times ({e}). {self._bus_advice()}"
+                        f"{what} from the gripper failed {attempt + 1} times ({e}). {self.backend.bus_advice()}"
                     ) from e
                 time.sleep(0.01)
                 self.bus.port_handler.ser.reset_input_buffer()
         raise AssertionError("unreachable")
-
-    def _bus_advice(self) -> str:
-        """What to check after a failed bus transaction: the wiring on hardware, the virtual bus in simulation."""
-        if self.sim is None:
-            return "Check the motors' power and the cable to the OpenRB-150."
-        if self.sim.lockstep:
-            return (
-                f"This is the simulator, in lockstep, where replies have no deadline, so the virtual bus itself "
-                f"failed ({self.sim.bus.describe()}); please report it."
-            )
-        return (
-            f"This is the simulator following the wall clock, where each reply is due in real time: the virtual "
-            f"bus, a thread of this process, got too little CPU ({self.sim.bus.describe()}). Free the CPU or use "
-            "smaller tactile images; `densetact simulate` records in lockstep, with no deadline."
-        )
 
     def _check_motor_faults(self) -> None:
         """Stop on a latched motor error: the motor has dropped its torque, so the trial is lost."""
@@ -377,6 +349,5 @@ class DenseTactGripper(Robot):
             for cam in self.cameras.values():
                 cam.disconnect()
         finally:
-            if self.sim is not None:
-                self.sim.close()
+            self.backend.close()
         logger.info(f"{self} disconnected.")
