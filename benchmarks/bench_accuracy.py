@@ -10,7 +10,9 @@ adopted as in lerobot-train), the same optimizer presets, windows sampled like l
 random training episode, a start frame uniform in ``[0, len - drop_n_last_frames)``). Model selection uses
 the *val* episodes (evaluated every ``--eval-every`` steps, first best kept); reported is that model's
 accuracy on the *test* episodes, each classified from its window at frame 0 as ``densetact evaluate`` does.
-Also reported: the static-grasp kNN baseline of ``densetact evaluate`` on the same split.
+Also reported: the static-grasp kNN baseline of ``densetact evaluate`` on the same split. The training
+recipes are compared as runs: ``--runs default,paper_recipe``; the paper's recipe gets 4 times the steps
+and evaluation interval, so that with its batch of 2 it sees as many windows as the default with 8.
 
 Every run prints a row as it finishes and the tables are rewritten after each run, so an interrupted
 benchmark keeps what it measured. Wall times are from a shared 2-core machine: compare within one table.
@@ -30,13 +32,10 @@ import torch
 from tqdm import tqdm
 
 from lerobot_densetact.data.labels import parse_task
+from lerobot_densetact.data.reader import EpisodeReader
 from lerobot_densetact.data.split import load_split
-from lerobot_densetact.evaluate import (
-    EpisodeReader,
-    fit_static_grasp_knn,
-    static_grasp_features,
-    window,
-)
+from lerobot_densetact.eval.baseline import fit_static_grasp_knn, static_grasp_features
+from lerobot_densetact.eval.predict import window
 from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig
 from lerobot_densetact.policies.layer_classifier.optim import PeriodicResetAdamConfig
 

@@ -6,26 +6,23 @@ Measures: forward + backward ms per sample (batch 2, training mode), inference m
 to load one 200-frame window of both (2, 96, 128) flow features plus the state, (a) through
 ``LeRobotDataset.__getitem__`` (what lerobot-train's DataLoader calls; importing lerobot_densetact installs
 the project's fast reader for array features) and (b) with the pyarrow reader that ``densetact evaluate``
-uses. If (a) exceeds the model's step time, the DataLoader is the bottleneck.
+uses. If (a) exceeds the model's step time, the DataLoader is the bottleneck. The data: one simulated trial
+a class (longer than 200 frames), made once under ``--data`` by ``densetact simulate`` and ``prepare``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import torch
+from sim_datasets import simulated_flow_dataset
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-from prepared_factory import FixtureSpec, make_prepared_dataset  # noqa: E402
-
-from lerobot_densetact.evaluate import EpisodeReader, window  # noqa: E402
-from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig  # noqa: E402
+from lerobot_densetact.data.reader import EpisodeReader
+from lerobot_densetact.eval.predict import window
+from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig
 
 
 def timed(fn, reps: int) -> float:
@@ -47,18 +44,14 @@ def main() -> None:
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    root = Path(args.data)
-    if not (root / "meta" / "split.json").is_file():
-        make_prepared_dataset(
-            root, FixtureSpec(episodes_per_class=1, frames=args.n_frames), "local/bench_cls"
-        )
-    meta = LeRobotDatasetMetadata("local/bench_cls", root=root)
+    repo_id, root = simulated_flow_dataset(args.data)
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
     cfg = LayerClassifierConfig(device="cpu", n_frames=args.n_frames)
     policy = make_policy(cfg, ds_meta=meta)
     pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
     n_params = sum(p.numel() for p in policy.parameters())
 
-    ds = LeRobotDataset("local/bench_cls", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    ds = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
     load_lerobot = timed(lambda: ds[0], args.reps)
     keys = list(cfg.input_features)
     reader = EpisodeReader(root, keys)

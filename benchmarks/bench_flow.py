@@ -19,23 +19,18 @@ import json
 import os
 import platform
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+from fit_renderer import read_real
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from fit_renderer import read_real  # noqa: E402
-
-from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, FPS  # noqa: E402
-from lerobot_densetact.data.labels import format_task  # noqa: E402
-from lerobot_densetact.data.prepare import recompress_data_files  # noqa: E402
-from lerobot_densetact.tactile.flow import (  # noqa: E402
+from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, FPS
+from lerobot_densetact.data.labels import format_task
+from lerobot_densetact.data.storage import recompress_data_files
+from lerobot_densetact.tactile.flow import (
     DEFAULT_FLOW_METHOD,
     FAITHFUL_FLOW_METHOD,
     FLOW_METHODS,
@@ -43,6 +38,7 @@ from lerobot_densetact.tactile.flow import (  # noqa: E402
     flow_sequence,
 )
 
+REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "densetact_real" / "run_2_raw.avi"
 RESULTS = REPO / "benchmarks" / "results"
 
@@ -238,7 +234,7 @@ def rewrite_parquet(root: Path, compression: str, level: int | None = None, roun
 def time_windows(root: Path, window: int, reads: int, fast: bool = False) -> dict:
     from lerobot.datasets import LeRobotDataset
 
-    from lerobot_densetact.data.prepare import use_fast_reader
+    from lerobot_densetact.data.reader import use_fast_reader
 
     deltas = [-(window - 1 - i) / FPS for i in range(window)]
     keys = [*FLOW_FEATURES.values(), "observation.state", "action"]

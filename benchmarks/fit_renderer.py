@@ -42,13 +42,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from lerobot_densetact.sim import World, simulate_trial
+from lerobot_densetact.sim.render import DISPLACEMENT_SHAPE, DisplacementShape, SensorRenderer
+from lerobot_densetact.sim.trial import PHASE_RUB
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from lerobot_densetact.sim import World, simulate_trial  # noqa: E402
-from lerobot_densetact.sim.render import DISPLACEMENT_SHAPE, DisplacementShape, SensorRenderer  # noqa: E402
-from lerobot_densetact.sim.trial import PHASE_RUB  # noqa: E402
-
 REAL_DIR = REPO / ".." / "shared" / "data" / "densetact_real"
 REAL = REAL_DIR / "run_2_raw.avi"
 RESULTS = REPO / "benchmarks" / "results"

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from fixtures.prepared import load_windows
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.utils.constants import OBS_STATE
-from prepared_factory import FixtureSpec, cached_dataset, load_windows
 
 from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, STATE_FEATURES, WRENCH_FEATURES
 from lerobot_densetact.data.labels import format_task
@@ -244,9 +244,9 @@ def test_periodic_reset_adam():
 # ---- with a prepared dataset -------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def fixture_root(tmp_path_factory):
-    return cached_dataset(tmp_path_factory, "small", FixtureSpec(episodes_per_class=3, frames=20))
+@pytest.fixture
+def fixture_root(small_dataset):
+    return small_dataset
 
 
 def _meta(root):
@@ -287,12 +287,10 @@ def test_episodes_shorter_than_the_window_without_padding(fixture_root):
     assert cfg.drop_n_last_frames == 19
 
 
-def test_dataset_without_flow_says_run_prepare(tmp_path_factory):
+def test_dataset_without_flow_says_run_prepare(noflow_dataset):
     from lerobot.policies.factory import make_policy as lerobot_make_policy
 
-    root = cached_dataset(
-        tmp_path_factory, "noflow", FixtureSpec(episodes_per_class=1, frames=8, with_flow=False)
-    )
+    root = noflow_dataset
     with pytest.raises(ValueError, match="densetact prepare"):
         lerobot_make_policy(LayerClassifierConfig(device="cpu", n_frames=4), ds_meta=_meta(root))
     # A state-only model trains on it.
