@@ -4,8 +4,8 @@
 
 Measures: forward + backward ms per sample (batch 2, training mode), inference ms per window, and the time
 to load one 200-frame window of both (2, 96, 128) flow features plus the state, (a) through
-``LeRobotDataset.__getitem__`` (what lerobot-train's DataLoader calls; importing lerobot_densetact installs
-the project's fast reader for array features) and (b) with the pyarrow reader that ``densetact evaluate``
+``LeRobotDataset.__getitem__`` (what lerobot-train's DataLoader calls, with the fast reader for array
+features that the plugin's discovery module installs) and (b) with the pyarrow reader that ``densetact evaluate``
 uses. If (a) exceeds the model's step time, the DataLoader is the bottleneck. The data: one simulated trial
 a class (longer than 200 frames), made once under ``--data`` by ``densetact simulate`` and ``prepare``.
 """
@@ -20,6 +20,8 @@ from pathlib import Path
 import torch
 from sim_datasets import simulated_flow_dataset
 
+import lerobot_robot_densetact  # noqa: F401  (as lerobot-train's plugin discovery imports it)
+from lerobot_densetact.constants import VIDEO_BACKEND
 from lerobot_densetact.data.reader import EpisodeReader
 from lerobot_densetact.eval.predict import window
 from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig
@@ -51,7 +53,12 @@ def main() -> None:
     pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
     n_params = sum(p.numel() for p in policy.parameters())
 
-    ds = LeRobotDataset(repo_id, root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    ds = LeRobotDataset(
+        repo_id,
+        root=root,
+        delta_timestamps=resolve_delta_timestamps(cfg, meta),
+        video_backend=VIDEO_BACKEND,
+    )
     load_lerobot = timed(lambda: ds[0], args.reps)
     keys = list(cfg.input_features)
     reader = EpisodeReader(root, keys)
