@@ -86,7 +86,7 @@ FLOW_METHODS: dict[str, FlowMethod] = {
             REFERENCE_SIZE,
             dict(PAPER_FARNEBACK_PARAMS),
             "The paper's pipeline: Farnebäck on 1024x768 gray frames with (0.5, 2, 8, 2, 5, 1.1, 0), "
-            "pooled by 8. About 100-150 ms per frame pair on one CPU core.",
+            "pooled by 8. The slowest method (benchmarks/results/flow.md times each).",
         ),
         FlowMethod(
             "farneback_half",

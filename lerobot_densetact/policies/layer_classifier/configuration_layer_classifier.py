@@ -98,7 +98,7 @@ class LayerClassifierConfig(PreTrainedConfig):
     dataset_repo_id: str | None = None
     flow_info: str | None = None  # the dataset's meta/flow.json, as JSON text
 
-    # Training recipe: "fast" (AdamW, see bench_recipes) or "paper" (Adam 5e-5, state reset every 10
+    # Training recipe: "fast" (AdamW; compared by benchmarks/bench_accuracy.py --runs default,paper_recipe) or "paper" (Adam 5e-5, state reset every 10
     # epochs, clip 1.0; also pass --batch_size=2).
     recipe: str = "fast"
     optimizer_lr: float = 1e-3
