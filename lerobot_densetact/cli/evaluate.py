@@ -42,7 +42,8 @@ class EvaluateConfig:
     knn_k: int = 5
     grasp_frames: int = 5
     tsne: bool = True
-    # Write test_results.json and the updated model card (README.md) beside the checkpoint.
+    # Write test_results.json, the updated model card (README.md) and the streaming detector's settling
+    # threshold, calibrated on the val split (detector.json), beside the checkpoint.
     update_checkpoint: bool = True
     device: str = "cpu"
 
@@ -162,10 +163,42 @@ def evaluate(cfg: EvaluateConfig) -> dict:
             figures["tsne_baseline"] = "tsne_baseline.png"
         results["baseline"] = baseline
     results["figures"] = figures
+    val = sorted(int(e) for e in split.get("val", []))
+    if cfg.update_checkpoint and val:
+        results["settling"] = calibrate_detector(
+            policy, pre, reader, val, task_of, meta.fps, Path(cfg.policy.path)
+        )
     (out_dir / "results.json").write_text(json.dumps(results, indent=2))
     if cfg.update_checkpoint:
         write_results_beside_checkpoint(policy, Path(cfg.policy.path), results)
     return results
+
+
+def calibrate_detector(policy, preprocessor, reader, episodes, task_of, fps: float, checkpoint: Path) -> dict:
+    """Stream the ``episodes`` (the val split) through a :class:`LayerDetector` frame by frame, calibrate
+    when its estimate may be acted on, and write ``detector.json`` beside the checkpoint."""
+    from dataclasses import asdict
+
+    from lerobot.utils.constants import OBS_STATE
+    from tqdm import tqdm
+
+    from lerobot_densetact.constants import FLOW_FEATURES
+    from lerobot_densetact.data.labels import parse_task
+    from lerobot_densetact.detector import LayerDetector
+    from lerobot_densetact.detector.settling import calibrate_settling, write_calibration
+
+    detector = LayerDetector(policy, preprocessor)
+
+    def val_episodes():
+        for ep in tqdm(episodes, desc="Calibrating the streaming detector on val episodes", unit="episode"):
+            arrays = reader.episode(ep)
+            flows = {s: arrays[FLOW_FEATURES[s]] for s in detector.sensors}
+            state = arrays[OBS_STATE] if detector.uses_state else None
+            yield flows, state, parse_task(task_of(ep)).layers
+
+    calibration = calibrate_settling(detector, val_episodes(), fps)
+    write_calibration(checkpoint, calibration)
+    return asdict(calibration)
 
 
 def _summary(results: dict) -> str:

@@ -253,7 +253,11 @@ class LayerClassifierModel(nn.Module):
 
     def embed(self, batch: dict[str, Tensor]) -> Tensor:
         """The window's latent (B, embed_dim): the masked mean over time of the encoder output."""
-        x, valid = self.tokens(batch)
+        return self.embed_tokens(*self.tokens(batch))
+
+    def embed_tokens(self, x: Tensor, valid: Tensor) -> Tensor:
+        """The latent of a window of per-frame tokens (B, T, token_dim) from :meth:`tokens`; the streaming
+        detector keeps each frame's token and calls this alone on every new frame."""
         x = self.proj(x)
         if self.config.head == "transformer":
             x = x + self.pos_embed[:, : x.shape[1]]

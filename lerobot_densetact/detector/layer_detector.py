@@ -1,0 +1,255 @@
+"""The layer classifier on a live stream: one robot observation in, the current layer estimate out.
+
+A trial starts at :meth:`LayerDetector.reset`. Each :meth:`~LayerDetector.update` computes the new flow of
+each sensor once (from the previous frame, which the detector keeps), turns the frame into the model's
+per-frame token once (one CNN pass per sensor, the wrench and joint MLPs) and keeps it in a ring buffer;
+then the transformer head runs on the current window. So the cost per frame is one flow pair and one CNN
+pass per sensor plus one head pass, whatever the window's length.
+
+The window is the one the classifier was trained and evaluated on: ``n_frames`` frames ``frame_stride``
+apart, starting at the trial's frame 0 while the trial is younger than a window (frames not seen yet are
+padding, exactly as at the end of a short episode), then the most recent full window. The estimate at the
+end of the first window is therefore the one ``densetact evaluate`` scores.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.utils.constants import OBS_STATE
+
+from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, TACTILE_SENSORS
+from lerobot_densetact.errors import PREPARE_HINT, DenseTactError
+from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD, FLOW_METHODS, FlowComputer
+
+logger = logging.getLogger(__name__)
+
+SETTLING_FILE = "detector.json"  # beside the checkpoint's weights, written by `densetact evaluate`
+PAPER_RELEASE = "paper_release"  # the paper's published flow (data/paper_npz.py), made with its Farneback
+
+
+@dataclass(frozen=True)
+class LayerEstimate:
+    """What the detector believes after the latest frame."""
+
+    probabilities: np.ndarray  # (4,) for 0, 1, 2, 3 layers
+    layers: int  # the most likely count
+    confidence: float  # its probability
+    seen: float  # fraction of a full window seen since reset, 0..1
+    settled: bool  # confident enough to act on (see Settling)
+    frames: int  # frames since reset, bridged ones included
+    bridged: int  # frames since reset that were repeated or missing and were filled in
+
+
+@dataclass(frozen=True)
+class Settling:
+    """When an estimate may be acted on: once its confidence reaches ``threshold`` (calibrated on
+    validation trials by :func:`~lerobot_densetact.detector.settling.calibrate_settling`), or when the
+    window is full. Without a calibration only a full window settles."""
+
+    threshold: float = float("inf")
+
+    def settled(self, confidence: float, seen: float) -> bool:
+        return seen >= 1.0 or confidence >= self.threshold
+
+    @classmethod
+    def load(cls, path: str | Path) -> Settling:
+        file = Path(path) / SETTLING_FILE
+        if not file.is_file():
+            return cls()
+        return cls(threshold=float(json.loads(file.read_text())["threshold"]))
+
+
+class LayerDetector:
+    """A trained layer classifier, fed one frame at a time."""
+
+    def __init__(self, policy, preprocessor, settling: Settling | None = None):
+        self.policy = policy.eval()
+        self.preprocessor = preprocessor
+        self.config = policy.config
+        self.settling = settling or Settling()
+        cfg = self.config
+        self.state_names: list[str] = list(cfg.state_feature_names or [])
+        self.flow_keys = [k for k in cfg.input_keys if k.startswith("observation.flow.")]
+        self.sensors = [s for s in TACTILE_SENSORS if FLOW_FEATURES[s] in self.flow_keys]
+        self.uses_state = OBS_STATE in cfg.input_keys
+        if self.uses_state and not self.state_names:
+            raise DenseTactError(
+                "The checkpoint does not say how its observation.state is named (state_feature_names): "
+                "train it with lerobot-train on a dataset from `densetact simulate` or `lerobot-record`."
+            )
+        flow_info = json.loads(cfg.flow_info) if cfg.flow_info else {}
+        self.trained_flow = flow_info.get("method", DEFAULT_FLOW_METHOD)
+        # The flow this detector computes from images: the training data's (None: a method it cannot make).
+        self.flow_method = {PAPER_RELEASE: "farneback"}.get(self.trained_flow, self.trained_flow)
+        if self.flow_method not in FLOW_METHODS:
+            self.flow_method = None
+        sizes = (flow_info.get("source") or {}).get("frame_size") or {}
+        self.frame_sizes = {s: [tuple(x) for x in sizes[s]] for s in self.sensors if sizes.get(s)}
+        self._flow = {s: FlowComputer(self.flow_method) for s in self.sensors} if self.flow_method else {}
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str = "cpu") -> LayerDetector:
+        """A detector from a layer_classifier checkpoint folder (``.../pretrained_model``), with the settling
+        threshold that ``densetact evaluate`` calibrated beside it, if any."""
+        from lerobot_densetact.eval.checkpoint import load_policy
+
+        policy, pre = load_policy(path, device=device)
+        return cls(policy, pre, Settling.load(path))
+
+    # ---- state ---------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """A new trial: forget the previous frames, flows and tokens."""
+        cfg = self.config
+        self._tokens: deque[torch.Tensor] = deque(maxlen=cfg.window_span)
+        self._frames = 0
+        self._bridged = 0
+        self._last_images: dict[str, np.ndarray] = {}
+        self._last_flows: dict[str, np.ndarray] = {}
+        for computer in self._flow.values():
+            computer.reset()
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return self.policy.state_dict()
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.policy.load_state_dict(state)
+
+    # ---- inputs --------------------------------------------------------------------------------------
+    def update(self, observation: dict, missed_frames: int = 0) -> LayerEstimate:
+        """The estimate after one more robot observation (the dict ``DenseTactGripper.get_observation()``
+        returns). ``missed_frames``: frames the caller knows were dropped before this one; their flow is
+        bridged by sharing this frame's flow among them."""
+        missing = [s for s in self.sensors if s not in observation]
+        if missing:
+            raise DenseTactError(
+                f"The observation has no {missing} image (it has {sorted(observation)}): the model reads both "
+                f"DenseTact sensors; record with the densetact_gripper robot, whose cameras are named "
+                f"{list(TACTILE_SENSORS)}."
+            )
+        state = None
+        if self.uses_state:
+            absent = [n for n in self.state_names if n not in observation]
+            if absent:
+                raise DenseTactError(
+                    f"The observation has no {absent}: the model reads observation.state named "
+                    f"{self.state_names}. Give the gripper a wrench estimator "
+                    f"(--robot.tactile_left.wrench_checkpoint) or use a model trained without the wrench."
+                )
+            state = np.array([observation[n] for n in self.state_names], dtype=np.float32)
+        return self.update_frames({s: observation[s] for s in self.sensors}, state, missed_frames)
+
+    def update_frames(
+        self, images: dict[str, np.ndarray], state: np.ndarray | None, missed_frames: int = 0
+    ) -> LayerEstimate:
+        """The estimate after one more frame: ``images`` sensor -> (H, W, 3) uint8 RGB, ``state`` in
+        :attr:`state_names` order (None for a model without state inputs)."""
+        if self.flow_method is None:
+            raise DenseTactError(
+                f"The model was trained on flow made by {self.trained_flow!r}, which the detector cannot compute "
+                f"from images (it knows {list(FLOW_METHODS)}); feed it flow with update_flow(), or train on a "
+                f"dataset from `densetact prepare`."
+            )
+        flows = {}
+        repeated = bool(self._last_images) and all(
+            np.array_equal(images[s], self._last_images[s]) for s in self.sensors
+        )
+        for sensor in self.sensors:
+            image = np.asarray(images[sensor])
+            self._check_image(sensor, image)
+            if repeated:  # a camera that gave the same frame again: the motion did not stop
+                flows[sensor] = self._last_flows[sensor]
+            else:
+                flows[sensor] = self._flow[sensor](image)
+                self._last_images[sensor] = image
+        return self.update_flow(flows, state, missed_frames, bridged=repeated)
+
+    def update_flow(
+        self,
+        flows: dict[str, np.ndarray],
+        state: np.ndarray | None,
+        missed_frames: int = 0,
+        bridged: bool = False,
+    ) -> LayerEstimate:
+        """The estimate after one more frame given its flow (sensor -> (2, 96, 128), as in a prepared
+        dataset) instead of its images: for prepared datasets, and the last step of :meth:`update`."""
+        for sensor in self.sensors:
+            if sensor not in flows:
+                raise DenseTactError(f"No flow for {sensor}: the model reads {self.sensors}. {PREPARE_HINT}.")
+            if tuple(np.shape(flows[sensor])) != FLOW_SHAPE:
+                raise DenseTactError(
+                    f"The {sensor} flow has shape {np.shape(flows[sensor])}, not {FLOW_SHAPE}. {PREPARE_HINT}."
+                )
+        self._last_flows = {s: np.asarray(flows[s], dtype=np.float32) for s in self.sensors}
+        steps = 1 + max(0, int(missed_frames))
+        per_step = dict(self._last_flows)
+        if steps > 1:  # the flow spans several frame intervals: share its magnitude among them
+            for sensor, flow in per_step.items():
+                flow = flow.copy()
+                flow[0] /= steps
+                per_step[sensor] = flow
+        token = self._token(per_step, state)
+        for _ in range(steps):
+            self._tokens.append(token)
+        self._frames += steps
+        self._bridged += steps - 1 + int(bridged)
+        return self._estimate()
+
+    def _check_image(self, sensor: str, image: np.ndarray) -> None:
+        if image.ndim != 3 or image.shape[2] != 3:
+            raise DenseTactError(
+                f"The {sensor} image has shape {image.shape}; an (H, W, 3) RGB frame is needed."
+            )
+        size = (int(image.shape[1]), int(image.shape[0]))
+        trained = self.frame_sizes.get(sensor)
+        if trained and size not in trained:
+            w, h = trained[0]
+            raise DenseTactError(
+                f"The {sensor} frames are {size[0]}x{size[1]}; the model was trained on {w}x{h} frames, and flow "
+                f"magnitudes depend on the resolution. Set --robot.{sensor}.width={w} --robot.{sensor}.height={h}, "
+                f"or train a model on recordings at this size."
+            )
+
+    # ---- the model -----------------------------------------------------------------------------------
+    @torch.no_grad()
+    def _token(self, flows: dict[str, np.ndarray], state: np.ndarray | None) -> torch.Tensor:
+        batch: dict = {FLOW_FEATURES[s]: torch.from_numpy(flows[s]).unsqueeze(0) for s in self.sensors}
+        if self.uses_state:
+            batch[OBS_STATE] = torch.from_numpy(np.asarray(state, dtype=np.float32)).unsqueeze(0)
+        batch["task"] = [""]
+        batch = self.preprocessor(batch)
+        tokens, _ = self.policy.model.tokens(batch)
+        return tokens[0, 0]
+
+    @torch.no_grad()
+    def _estimate(self) -> LayerEstimate:
+        cfg = self.config
+        n, stride, span = cfg.n_frames, cfg.frame_stride, cfg.window_span
+        tokens = list(self._tokens)
+        # The trial's first window as far as it is seen, then the latest full window.
+        picked = tokens[::stride] if self._frames <= span else tokens[-span::stride]
+        x = torch.zeros(1, n, tokens[0].shape[-1], dtype=tokens[0].dtype, device=tokens[0].device)
+        x[0, : len(picked)] = torch.stack(picked)
+        valid = torch.zeros(1, n, dtype=torch.bool, device=x.device)
+        valid[0, : len(picked)] = True
+        model = self.policy.model
+        probs = torch.softmax(model.head(model.embed_tokens(x, valid)), dim=-1)[0].cpu().numpy()
+        layers = int(probs.argmax())
+        seen = min(1.0, self._frames / span)
+        confidence = float(probs[layers])
+        return LayerEstimate(
+            probabilities=probs.astype(np.float32),
+            layers=layers,
+            confidence=confidence,
+            seen=seen,
+            settled=self.settling.settled(confidence, seen),
+            frames=self._frames,
+            bridged=self._bridged,
+        )
