@@ -124,3 +124,17 @@ def test_a_motor_fault_mid_episode_keeps_the_saved_episodes(tmp_path, monkeypatc
 def test_unknown_material_is_refused_before_anything_runs(tmp_path):
     with pytest.raises(ValueError, match=r"the simulator has \['cloth', 'paper'\]"):
         SimulateConfig(material="wood")
+
+
+def test_a_config_error_is_the_last_line_the_user_sees(capsys):
+    """draccus wraps the config's own error in "Couldn't instantiate class ..."; the command unwraps it."""
+    from lerobot_densetact.cli.simulate import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["--material=wood"])
+    assert info.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert (
+        lines[-1]
+        == "densetact simulate: error: Unknown --material='wood'; the simulator has ['cloth', 'paper']."
+    )

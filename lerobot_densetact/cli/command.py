@@ -9,6 +9,7 @@ from collections.abc import Callable
 from typing import Any
 
 import draccus
+from draccus.utils import ParsingError
 
 from lerobot_densetact.errors import DenseTactError
 
@@ -32,9 +33,20 @@ def run_command(
     try:
         cfg = draccus.parse(config_class=config_class, args=sys.argv[1:] if argv is None else argv)
         result = command(cfg)
-    except DenseTactError as err:
-        print(f"densetact {name}: error: {err}", file=sys.stderr)
+    except (DenseTactError, ParsingError) as err:
+        print(f"densetact {name}: error: {_reason(err)}", file=sys.stderr)
         raise SystemExit(EXIT_BAD_INPUT) from None
     if summary is not None:
         print(summary(result))
     return 0
+
+
+def _reason(err: BaseException) -> str:
+    """What to tell the user: draccus wraps a config's own ``__post_init__`` error in a generic "Couldn't
+    instantiate class ..." ParsingError; the config's message is the one that names the fix."""
+    cause = err
+    while cause.__cause__ is not None:
+        cause = cause.__cause__
+        if isinstance(cause, DenseTactError):
+            return str(cause)
+    return str(err) if cause is err else f"{err} {cause}"
