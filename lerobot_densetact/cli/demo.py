@@ -51,6 +51,32 @@ class DemoConfig:
     n_frames: int = 25
     frame_stride: int = 8
     num_workers: int = 1
+    # Replace the previous demo in output_dir (a folder the demo did not make is never deleted).
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        """Every argument is checked here, before minutes of simulation and before anything is deleted."""
+        from lerobot_densetact.data.split import split_counts
+        from lerobot_densetact.sim import MATERIALS
+        from lerobot_densetact.tactile.flow import FLOW_METHODS
+
+        if self.material not in MATERIALS:
+            raise DenseTactError(
+                f"Unknown --material={self.material!r}; the simulator has {sorted(MATERIALS)}."
+            )
+        if self.flow_method not in FLOW_METHODS:
+            raise DenseTactError(
+                f"Unknown --flow_method={self.flow_method!r}; choose one of {list(FLOW_METHODS)}."
+            )
+        _, n_val, n_test = split_counts(self.episodes_per_class)
+        if not (n_val and n_test):
+            raise DenseTactError(
+                f"--episodes_per_class={self.episodes_per_class} leaves no validation or test trial per class "
+                f"(the split holds out 15% + 15% of each class): use at least 3, better 10."
+            )
+        for name in ("steps", "batch_size", "n_frames", "frame_stride", "width", "height", "sim_workers"):
+            if getattr(self, name) < 1:
+                raise DenseTactError(f"--{name} must be at least 1, got {getattr(self, name)}.")
 
 
 def _say(step: str, command: list[str] | None = None) -> None:
@@ -70,6 +96,11 @@ def demo(cfg: DemoConfig) -> dict:
         if not (out / MARKER).exists():
             raise DenseTactError(
                 f"{out} exists and was not made by `densetact demo`; choose another --output_dir."
+            )
+        if not cfg.overwrite:
+            raise DenseTactError(
+                f"{out} holds a previous demo (its model and datasets). Pass --overwrite=true to replace it, or "
+                f"choose another --output_dir."
             )
         shutil.rmtree(out)
     out.mkdir(parents=True)
