@@ -100,6 +100,12 @@ def test_existing_root_is_not_overwritten_by_default(tmp_path):
     (tmp_path / "a").mkdir()
     with pytest.raises(DenseTactError, match="--dataset.overwrite=true"):
         simulate(small(tmp_path / "a"))
+    (tmp_path / "a" / "notes.txt").write_text("mine")  # not a dataset: never deleted, even when asked
+    cfg = small(tmp_path / "a")
+    cfg.dataset.overwrite = True
+    with pytest.raises(DenseTactError, match="not a LeRobot dataset; not deleting it"):
+        simulate(cfg)
+    assert (tmp_path / "a" / "notes.txt").read_text() == "mine"
 
 
 def test_a_motor_fault_mid_episode_keeps_the_saved_episodes(tmp_path, monkeypatch):

@@ -99,7 +99,7 @@ def prepare(cfg: PrepareConfig):
     layers = checks.episode_layers(tasks)
     if not tasks:
         raise DenseTactError(f"The dataset at {source_root} has no episodes. Record some first.")
-    checks.prepare_output(source_root, output_root, cfg.overwrite)
+    checks.make_room(output_root, cfg.overwrite, source_root=source_root)
 
     # LeRobot's per-episode bookkeeping shows a `datasets` progress bar of its own for every episode saved.
     datasets.disable_progress_bars()

@@ -28,6 +28,7 @@ from tqdm import tqdm
 from lerobot_densetact.cameras.densetact import DenseTactCameraConfig
 from lerobot_densetact.cli.command import run_command
 from lerobot_densetact.constants import FPS, MAX_LAYERS, VIDEO_BACKEND
+from lerobot_densetact.data.checks import make_room
 from lerobot_densetact.data.labels import format_task
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.robots.densetact_gripper import (
@@ -102,12 +103,9 @@ def trial_seed(seed: int, material: str, layers: int, episode: int) -> int:
 
 def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     root = Path(cfg.dataset.root) if cfg.dataset.root is not None else HF_LEROBOT_HOME / cfg.dataset.repo_id
-    if root.exists():
-        if not cfg.dataset.overwrite:
-            raise DenseTactError(
-                f"{root} already exists. Choose another --dataset.root, or pass --dataset.overwrite=true to replace it."
-            )
-        shutil.rmtree(root)
+    make_room(
+        root, cfg.dataset.overwrite, overwrite_flag="--dataset.overwrite=true", root_flag="--dataset.root"
+    )
     os.environ.setdefault(
         "SVT_LOG", "1"
     )  # the AV1 encoder's banner, twice per episode, buries the progress bar

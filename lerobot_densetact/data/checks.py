@@ -80,24 +80,33 @@ def episode_layers(tasks: dict[int, str]) -> dict[int, int]:
     return layers
 
 
-def prepare_output(source_root: Path, output_root: Path, overwrite: bool) -> None:
-    """Make room for a new dataset at ``output_root``: refuse the source itself, an existing dataset
-    without ``overwrite``, and any folder that is not a dataset (never deleted, even with ``overwrite``)."""
-    src, out = source_root.resolve(), output_root.expanduser().resolve()
-    if out == src or src in out.parents:
-        raise DenseTactError(
-            f"The output {out} is the recorded dataset or inside it. Choose another --output.root."
-        )
+def make_room(
+    output_root: Path,
+    overwrite: bool,
+    *,
+    source_root: Path | None = None,
+    overwrite_flag: str = "--overwrite=true",
+    root_flag: str = "--output.root",
+) -> None:
+    """Make room for a new dataset at ``output_root``: refuse the source itself (or a folder inside it), an
+    existing dataset without ``overwrite``, and any folder that is not a LeRobot dataset, which is never
+    deleted, even with ``overwrite``. The flags name the user's options in the messages."""
+    out = Path(output_root).expanduser().resolve()
+    if source_root is not None:
+        src = Path(source_root).resolve()
+        if out == src or src in out.parents:
+            raise DenseTactError(
+                f"The output {out} is the recorded dataset or inside it. Choose another {root_flag}."
+            )
     if not out.exists():
         return
     if not overwrite:
         raise DenseTactError(
-            f"The output {out} already exists. Pass --overwrite=true to replace it, or choose another "
-            f"--output.root."
+            f"{out} already exists. Pass {overwrite_flag} to replace it, or choose another {root_flag}."
         )
-    if any(out.iterdir()) and not (out / "meta" / "info.json").is_file():
+    if not out.is_dir() or (any(out.iterdir()) and not (out / "meta" / "info.json").is_file()):
         raise DenseTactError(
-            f"The output {out} exists and is not a LeRobot dataset; not deleting it even with "
-            f"--overwrite=true. Choose another --output.root."
+            f"{out} exists and is not a LeRobot dataset; not deleting it even with {overwrite_flag}. Choose "
+            f"another {root_flag}."
         )
     shutil.rmtree(out)

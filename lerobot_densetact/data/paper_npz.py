@@ -38,7 +38,7 @@ from lerobot_densetact.constants import (
     TACTILE_RIGHT,
     VIDEO_BACKEND,
 )
-from lerobot_densetact.data.checks import prepare_output
+from lerobot_densetact.data.checks import make_room
 from lerobot_densetact.data.labels import format_task
 from lerobot_densetact.data.prepare import FLOW_NAMES, PrepareResult, finish_prepared
 from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED
@@ -99,7 +99,7 @@ def import_paper_npz(
                     f"Missing {npz_dir / name.format(k=k)}. Download the paper's release (Zenodo record "
                     f"13328677) and pass the folder that holds its *_{{k}}_layers.npz files."
                 )
-    prepare_output(npz_dir, root, overwrite)
+    make_room(root, overwrite, source_root=npz_dir, root_flag="output root")
     features = {
         "observation.state": {
             "dtype": "float32",
