@@ -256,3 +256,32 @@ def test_fast_reader_works_in_spawned_dataloader_workers(prepared):
     torch.testing.assert_close(
         batch[FLOW_FEATURES["tactile_left"]][0], dataset[0][FLOW_FEATURES["tactile_left"]]
     )
+
+
+def test_what_is_not_a_recording_is_named(prepared, tmp_path):
+    from fixtures.recorded import recorded_features
+    from lerobot.datasets import LeRobotDataset
+
+    _, result = prepared
+    with pytest.raises(DenseTactError, match="already prepared.*train on it directly"):
+        prepare(
+            PrepareConfig(DatasetRef("local/rec_flow", result.root), output=DatasetRef(root=tmp_path / "o"))
+        )
+    empty = LeRobotDataset.create(
+        "local/empty", fps=10, root=tmp_path / "empty", features=recorded_features()
+    )
+    empty.finalize()  # what a lerobot-record stopped before its first episode leaves
+    with pytest.raises(DenseTactError, match="no saved episode"):
+        prepare(PrepareConfig(DatasetRef("local/empty", tmp_path / "empty")))
+
+
+def test_mixed_materials_and_classes_too_small_to_test_are_warned_about(tmp_path, caplog):
+    labels = [("cloth", 0), ("paper", 1), ("cloth", 1), ("cloth", 1)]
+    rec = make_recorded_dataset(tmp_path / "mixed", labels=labels, frames=3, video=False)
+    with caplog.at_level("WARNING"):
+        result = prepare(
+            PrepareConfig(DatasetRef("local/mixed", rec), method=METHOD, num_workers=1, progress=False)
+        )
+    assert "mixes materials ['cloth', 'paper']" in caplog.text
+    assert "0 layers: 1" in caplog.text and "1 layers: 3" not in caplog.text
+    assert len(result.split["test"]) == 1 and result.split["test"][0] in (1, 2, 3)  # one of class 1's three

@@ -13,6 +13,7 @@ the train episodes only. The steps are in :mod:`lerobot_densetact.data.prepare`;
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -23,6 +24,8 @@ from lerobot_densetact.constants import FLOW_FEATURES
 from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -97,8 +100,8 @@ def prepare(cfg: PrepareConfig):
     checks.check_tactile_features(meta.features, source_root)
     tasks = checks.episode_tasks(meta)
     layers = checks.episode_layers(tasks)
-    if not tasks:
-        raise DenseTactError(f"The dataset at {source_root} has no episodes. Record some first.")
+    for warning in checks.label_warnings(tasks, layers, cfg.split_fractions):
+        logger.warning(warning)
     checks.make_room(output_root, cfg.overwrite, source_root=source_root)
 
     # LeRobot's per-episode bookkeeping shows a `datasets` progress bar of its own for every episode saved.

@@ -33,6 +33,11 @@ def resolve_root(repo_id: str, root: str | Path | None) -> Path:
 
 def check_tactile_features(features: dict, root: Path) -> None:
     missing = [key for key in IMAGE_FEATURES.values() if key not in features]
+    if missing and any(key.startswith("observation.flow.") for key in features):
+        raise DenseTactError(
+            f"The dataset at {root} is already prepared (it holds {sorted(k for k in features if k.startswith('observation.flow.'))} "
+            f"and no tactile videos): train on it directly, or prepare the recorded dataset it came from."
+        )
     if missing:
         raise DenseTactError(
             f"The dataset at {root} has no tactile camera feature(s) {missing}. Its features are: "
@@ -47,7 +52,12 @@ def check_tactile_features(features: dict, root: Path) -> None:
 
 
 def episode_tasks(meta) -> dict[int, str]:
-    """Episode index -> its task string; an error when an episode has none or several."""
+    """Episode index -> its task string; an error when there is no episode, or one has none or several."""
+    if not meta.total_episodes or meta.episodes is None:
+        raise DenseTactError(
+            f"The dataset at {meta.root} has no saved episode (a recording stopped before its first episode "
+            f"was saved leaves one like this). Record at least one episode per class, with a new --dataset.root."
+        )
     out = {}
     for row in meta.episodes:
         tasks = list(row["tasks"])
@@ -78,6 +88,31 @@ def episode_layers(tasks: dict[int, str]) -> dict[int, int]:
             f"--dataset.single_task='{example}' (the right material and count), or fix meta/tasks.parquet."
         )
     return layers
+
+
+def label_warnings(tasks: dict[int, str], layers: dict[int, int], fractions) -> list[str]:
+    """What about the labels is legal but probably not meant: materials mixed in one dataset, and classes
+    too small for the split to hold any of their trials out for validation or test."""
+    from lerobot_densetact.data.split import split_counts
+
+    warnings = []
+    materials = sorted({parse_task(task).material for task in tasks.values()})
+    if len(materials) > 1:
+        warnings.append(
+            f"The dataset mixes materials {materials}: the classifier counts layers whatever the material, so "
+            f"its accuracy will be that of the mix. Record one dataset per material to compare them."
+        )
+    per_class: dict[int, int] = {}
+    for k in layers.values():
+        per_class[k] = per_class.get(k, 0) + 1
+    thin = {k: n for k, n in sorted(per_class.items()) if 0 in split_counts(n, fractions)[1:]}
+    if thin:
+        listed = ", ".join(f"{k} layers: {n}" for k, n in thin.items())
+        warnings.append(
+            f"Too few trials in some classes for the split to hold any out for validation and test ({listed} "
+            f"trials): evaluation will have nothing of them to test. Record at least 3 per class, better 10."
+        )
+    return warnings
 
 
 def make_room(
