@@ -270,3 +270,19 @@ def test_sim_runs_at_normal_priority_after_the_thread_was_made_real_time(tmp_pat
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         if robot.is_connected:
             robot.disconnect()
+
+
+def test_calibration_without_a_terminal_says_it_needs_one(tmp_path, monkeypatch):
+    from lerobot_densetact.errors import DenseTactError
+
+    def closed_stdin(prompt=""):
+        raise EOFError
+
+    monkeypatch.setattr("builtins.input", closed_stdin)
+    robot = DenseTactGripper(gripper_config(tmp_path))
+    robot.connect(calibrate=False)
+    try:
+        with pytest.raises(DenseTactError, match="no terminal.*Run lerobot-calibrate in a terminal"):
+            robot.calibrate()
+    finally:
+        robot.disconnect()

@@ -35,6 +35,7 @@ from lerobot_densetact.constants import (
     TACTILE_RIGHT,
     WRENCH_FEATURES,
 )
+from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.protocol import ForceStop, StepSampler
 
 from .backend import make_backend
@@ -59,6 +60,17 @@ HARDWARE_ERRORS = {
 }
 # A status packet lost to noise (or, in simulation, to a busy CPU) should cost a retry, not the episode.
 BUS_RETRIES = 2
+
+
+def _ask(prompt: str, command: str) -> None:
+    """Wait for the person at the gripper: these steps need someone to move or cable it."""
+    try:
+        input(prompt)
+    except EOFError:
+        raise DenseTactError(
+            f"{command} waits for you to press ENTER once the gripper is ready, and this process has no "
+            f"terminal (its input is closed). Run {command} in a terminal."
+        ) from None
 
 
 class DenseTactGripper(Robot):
@@ -194,7 +206,7 @@ class DenseTactGripper(Robot):
         for joint in JOINTS:
             self.bus.write("Homing_Offset", joint, 0)
         pose = ", ".join(f"{j} {math.degrees(a):+.1f} deg" for j, a in CALIBRATION_POSE_RAD.items())
-        input(f"Open both fingers against their open stops ({pose}) and press ENTER...")
+        _ask(f"Open both fingers against their open stops ({pose}) and press ENTER...", "lerobot-calibrate")
         raw = self.bus.sync_read("Present_Position", normalize=False)
         self.calibration = {}
         for joint in JOINTS:
@@ -231,7 +243,10 @@ class DenseTactGripper(Robot):
 
     def setup_motors(self) -> None:
         for joint in reversed(JOINTS):
-            input(f"Connect the controller board to the '{joint}' motor only and press enter.")
+            _ask(
+                f"Connect the controller board to the '{joint}' motor only and press enter.",
+                "lerobot-setup-motors",
+            )
             self.backend.plug_only(JOINTS.index(joint))
             self.bus.setup_motor(joint)
             print(f"'{joint}' motor id set to {self.bus.motors[joint].id}")
