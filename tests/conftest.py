@@ -45,3 +45,124 @@ def small_checkpoint(tmp_path_factory, small_dataset) -> Path:
         raise RuntimeError(f"lerobot-train failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
     (out / "train_log.txt").write_text(proc.stdout + proc.stderr)
     return out / "checkpoints" / "last" / "pretrained_model"
+
+
+# ---- the layer head and the gate (tests/test_layer_head.py, tests/test_layer_gate.py) -----------------
+# One simulated recording of short 1-layer trials serves them all: a detector trained on it (without the
+# wrench, which lerobot-rollout does not pass to a policy), the recording with the detector's feature
+# (`densetact add-layers`), and a tiny ACT trained on that copy.
+
+LAYER_TRIAL = {"idle_s": 0.5, "close_steps": 40, "rub_period_s": 2.0, "rub_periods": 2, "release_s": 0.5}
+LAYER_SIZE = {"width": 128, "height": 96}
+LAYER_WINDOW = {"n_frames": 8, "frame_stride": 5}  # a 36-frame window: settled 1.1 s into the 4 s rub
+
+
+def _run(cmd: list[str], out: Path) -> None:
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{cmd[0]} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
+    (out / "train_log.txt").write_text(proc.stdout + proc.stderr)
+
+
+@pytest.fixture(scope="session")
+def layer_recording(tmp_path_factory) -> Path:
+    """``local/layer_sim``: 3 simulated 1-layer cloth trials of 7 s (70 frames, 128x96 images, no video)."""
+    from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
+    from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
+
+    root = tmp_path_factory.mktemp("layers") / "layer_sim"
+    dataset = SimulateDatasetConfig(repo_id="local/layer_sim", root=root, video=False, image_writer_threads=0)
+    simulate(
+        SimulateConfig(
+            dataset=dataset,
+            layers=[1],
+            episodes_per_class=3,
+            seed=3,
+            num_workers=1,
+            teleop=DenseTactRubConfig(**LAYER_TRIAL),
+            **LAYER_SIZE,
+        )
+    )
+    return root
+
+
+@pytest.fixture(scope="session")
+def layer_detector(layer_recording) -> Path:
+    """A tiny layer_classifier (flow and joints, no wrench) after 8 steps on the prepared recording: all its
+    trials hold 1 layer, so it answers 1 layer, which makes the gate's decisions known in advance."""
+    from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
+
+    prepared = prepare(
+        PrepareConfig(
+            DatasetRef("local/layer_sim", layer_recording),
+            method="farneback_quarter",
+            num_workers=1,
+            progress=False,
+        )
+    )
+    out = layer_recording.parent / "detector"
+    out.mkdir()
+    cmd = lerobot_train_command(
+        prepared.root,
+        out / "run",
+        "--policy.inputs=[flow_left,flow_right,joints]",
+        f"--policy.n_frames={LAYER_WINDOW['n_frames']}",
+        f"--policy.frame_stride={LAYER_WINDOW['frame_stride']}",
+        "--policy.flow_channels=[4,8,8,8]",
+        "--policy.flow_hidden_dim=16",
+        "--policy.dim_feedforward=32",
+        "--policy.n_layers=1",
+        "--policy.optimizer_lr=0.003",
+        "--steps=8",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--log_freq=4",
+    )
+    _run(cmd, out)
+    return out / "run" / "checkpoints" / "last" / "pretrained_model"
+
+
+@pytest.fixture(scope="session")
+def layer_dataset(layer_recording, layer_detector) -> Path:
+    """The recording with ``observation.environment_state`` from the detector and, as lerobot-rollout will
+    give it, only the joints' .pos as ``observation.state`` (``densetact add-layers --rollout_state=true``)."""
+    from lerobot_densetact.cli.add_layers import AddLayersConfig, add_layers
+    from lerobot_densetact.cli.prepare import DatasetRef
+
+    source = DatasetRef("local/layer_sim", layer_recording)
+    cfg = AddLayersConfig(source, detector_path=str(layer_detector), rollout_state=True, progress=False)
+    return add_layers(cfg).root
+
+
+@pytest.fixture(scope="session")
+def layer_act(layer_dataset) -> Path:
+    """A tiny ACT after 4 lerobot-train steps on the tactile images, the joints and the layer feature."""
+    import sys
+
+    out = layer_dataset.parent / "act"
+    out.mkdir()
+    cmd = [
+        str(Path(sys.executable).with_name("lerobot-train")),
+        "--policy.type=act",
+        "--dataset.repo_id=local/layer_sim_layers",
+        f"--dataset.root={layer_dataset}",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.dim_model=32",
+        "--policy.n_heads=2",
+        "--policy.dim_feedforward=64",
+        "--policy.n_encoder_layers=1",
+        "--policy.n_decoder_layers=1",
+        "--policy.use_vae=false",
+        "--policy.chunk_size=5",
+        "--policy.n_action_steps=5",
+        f"--output_dir={out / 'run'}",
+        "--steps=4",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--log_freq=2",
+        "--wandb.enable=false",
+    ]
+    _run(cmd, out)
+    return out / "run" / "checkpoints" / "last" / "pretrained_model"

@@ -8,6 +8,7 @@ COMMANDS = {
     "simulate": "record a labelled LeRobotDataset of simulated trials, every class",
     "prepare": "compute tactile optical flow and the train/val/test split: a training-ready dataset",
     "evaluate": "test accuracy, confusion matrix and t-SNE of a trained layer classifier",
+    "add-layers": "a copy of a recorded dataset with the layer probabilities, for a downstream policy",
 }
 
 
@@ -30,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     if command not in COMMANDS:
         print(f"densetact: unknown command {command!r}.\n\n{usage()}", file=sys.stderr)
         raise SystemExit(2)
-    return importlib.import_module(f"lerobot_densetact.cli.{command}").main(rest)
+    return importlib.import_module(f"lerobot_densetact.cli.{command.replace('-', '_')}").main(rest)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,223 @@
+"""The layer gate: a policy that makes sure of the layer count before a downstream policy acts.
+
+Each call is one control tick (``lerobot-rollout`` gives a policy one frame a tick). The gate plays the
+``densetact_rub`` teleoperator's trial (the same :class:`~lerobot_densetact.teleoperators.rubbing.DenseTactRub`,
+on the gate's clock) and feeds every frame of it to the streaming detector, from the trial's first frame.
+Once the detector's estimate is settled during the rub:
+
+- the wanted count: the wrapped policy acts from this tick on (its own pre- and postprocessor around it),
+  given ``observation.environment_state`` = the detector's probabilities where it reads that feature;
+- another count: the gripper opens (``release_s``, from where it is), and a new trial starts (the detector
+  reset), until the count is right.
+
+A rub that ends with no settled estimate (a detector window longer than the rub) is not a count: the
+trial's own release follows and the gate regrasps. :meth:`reset` (a new episode) forgets all of it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_densetact.constants import TACTILE_SENSORS
+from lerobot_densetact.errors import DenseTactError
+from lerobot_densetact.processor import LAYER_FEATURE, DetectorFeed
+from lerobot_densetact.teleoperators.rubbing import DenseTactRub
+
+from .configuration_layer_gate import LAYER_GATE, LayerGateConfig
+
+logger = logging.getLogger(__name__)
+
+RELEASE, HANDOVER = "release", "handover"
+NOMINAL_IMAGE = (3, 768, 1024)  # the DenseTact's frame, where the wrapped policy does not name the size
+
+
+class LayerGatePolicy(PreTrainedPolicy):
+    """Rub, count, regrasp until the count is ``want_layers``, then run the wrapped policy."""
+
+    config_class = LayerGateConfig
+    name = LAYER_GATE
+
+    def __init__(self, config: LayerGateConfig, **kwargs):
+        super().__init__(config)
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        from lerobot_densetact.detector import LayerDetector
+
+        self.config = config
+        for name in ("wrapped_path", "detector_path"):
+            path = getattr(config, name)
+            if not path or not Path(path).is_dir():
+                raise DenseTactError(
+                    f"--policy.{name} must be a folder of a trained policy, got {path!r}: the wrapped policy's "
+                    "pretrained_model (wrapped_path) and a layer_classifier checkpoint (detector_path)."
+                )
+        device = config.device or "cpu"
+        wrapped_cfg = PreTrainedConfig.from_pretrained(
+            config.wrapped_path, cli_overrides=[f"--device={device}"]
+        )
+        if wrapped_cfg.type == LAYER_GATE:
+            raise DenseTactError("--policy.wrapped_path is a layer_gate itself: wrap the downstream policy.")
+        self.wrapped = get_policy_class(wrapped_cfg.type).from_pretrained(
+            config.wrapped_path, config=wrapped_cfg
+        )
+        self.wrapped_pre, self.wrapped_post = make_pre_post_processors(
+            wrapped_cfg,
+            pretrained_path=config.wrapped_path,
+            preprocessor_overrides={"device_processor": {"device": device}},
+        )
+        self.detector = LayerDetector.from_pretrained(config.detector_path, device=device)
+        self.feed = DetectorFeed(self.detector, config.state_names)
+        if config.input_features is None or config.output_features is None:
+            self._adopt_features(wrapped_cfg)
+        self.rub = DenseTactRub(config.trial)
+        self.protocol = self.rub.protocol
+        # The trial's clock (the wall clock, as the robot's and the simulator's); tests step it.
+        self.clock: Callable[[], float] = time.perf_counter
+        self.rub.clock = lambda: self.clock()
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: LayerGateConfig | None = None, **kwargs):
+        """The gate from its folder: its config; the two policies load from their own paths."""
+        if config is None:
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path)
+        return cls(config).eval()
+
+    def _save_pretrained(self, save_directory: Path, state_dict=None) -> None:
+        self.config._save_pretrained(save_directory)  # no weights of its own
+
+    def _adopt_features(self, wrapped_cfg: PreTrainedConfig) -> None:
+        """Inputs: the wrapped policy's (without the feature the gate gives it), the tactile images and the
+        state; outputs: the wrapped policy's action."""
+        inputs = {k: v for k, v in (wrapped_cfg.input_features or {}).items() if k != LAYER_FEATURE}
+        for sensor in TACTILE_SENSORS:
+            inputs.setdefault(f"{OBS_IMAGES}.{sensor}", PolicyFeature(FeatureType.VISUAL, NOMINAL_IMAGE))
+        inputs[OBS_STATE] = PolicyFeature(FeatureType.STATE, (len(self.config.state_names),))
+        self.config.input_features = inputs
+        self.config.output_features = dict(wrapped_cfg.output_features or {})
+        if ACTION not in self.config.output_features:
+            raise DenseTactError(f"The policy at {self.config.wrapped_path} has no {ACTION} output.")
+
+    # ---- episode state ---------------------------------------------------------------------------
+    def reset(self) -> None:
+        """A new episode: a fresh trial at the next tick, the detector and the wrapped policy cleared."""
+        self.phase: str | None = None  # the trial's phase, RELEASE or HANDOVER
+        self.attempt = 0
+        self.ticks = 0
+        self.estimate = None
+        self._release_start = 0.0
+        self._release_from = None
+        self._pose = None
+        self.detector.reset()
+        self._reset_wrapped()
+
+    def _reset_wrapped(self) -> None:
+        self.wrapped.reset()
+        self.wrapped_pre.reset()
+        self.wrapped_post.reset()
+
+    def _start_trial(self) -> None:
+        self.attempt += 1
+        self.detector.reset()
+        self.rub.start_trial()
+        logger.info(f"layer_gate: tick {self.ticks}: attempt {self.attempt}: grasp and rub")
+
+    def _set_phase(self, phase: str) -> None:
+        if phase != self.phase:
+            logger.info(f"layer_gate: tick {self.ticks}: {phase}")
+        self.phase = phase
+
+    # ---- acting ----------------------------------------------------------------------------------
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        try:
+            return self._tick(batch)
+        finally:
+            self.ticks += 1
+
+    def _tick(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        if self.phase == HANDOVER:
+            self.estimate = self.feed(batch)
+            return self._wrapped_action(batch)
+        if self.phase == RELEASE and self._release_fraction() >= 1.0:
+            self.phase = None
+        if self.phase is None or (
+            self.phase != RELEASE and self.protocol.phase_at(self.rub.trial_time_s) == "done"
+        ):
+            self._start_trial()
+        if self.phase == RELEASE:
+            return self._action(self.protocol.release_pose(self._release_fraction(), self._release_from))
+        self.estimate = est = self.feed(batch)
+        stage = self.protocol.phase_at(self.rub.trial_time_s)
+        if stage == "rub" and est.settled:
+            what = f"{est.layers} layers (p {est.confidence:.2f}, {est.frames} frames)"
+            if est.layers == self.config.want_layers:
+                logger.info(f"layer_gate: attempt {self.attempt}: {what}, as wanted: handing over")
+                self._set_phase(HANDOVER)
+                self._reset_wrapped()
+                return self._wrapped_action(batch)
+            logger.info(
+                f"layer_gate: attempt {self.attempt}: {what}, {self.config.want_layers} wanted: releasing to regrasp"
+            )
+            self._release_start, self._release_from = self.clock(), self._pose
+            self._set_phase(RELEASE)
+            return self._action(self.protocol.release_pose(0.0, self._release_from))
+        if stage == "release" and self.phase == "rub":
+            logger.info(
+                f"layer_gate: attempt {self.attempt}: the rub ended with no settled estimate ({est.seen:.0%} of "
+                "the detector's window seen): regrasping"
+            )
+        self._set_phase(stage)
+        return self._action(self.protocol.pose_at(self.rub.trial_time_s))
+
+    def _release_fraction(self) -> float:
+        if self.protocol.release_s <= 0:
+            return 1.0
+        return (self.clock() - self._release_start) / self.protocol.release_s
+
+    def _action(self, pose_rad) -> torch.Tensor:
+        """A (1, 4) action in the robot's degrees, bus order (the gripper's action features)."""
+        self._pose = pose_rad
+        return torch.tensor([[math.degrees(a) for a in pose_rad]], dtype=torch.float32)
+
+    def _wrapped_action(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        observation = dict(batch)
+        if LAYER_FEATURE in (self.wrapped.config.input_features or {}) and LAYER_FEATURE not in observation:
+            probs = torch.from_numpy(self.estimate.probabilities)[None]
+            observation[LAYER_FEATURE] = probs.to(batch[OBS_STATE].device)
+        action = self.wrapped.select_action(self.wrapped_pre(observation))
+        return self.wrapped_post(action)
+
+    def predict_action_chunk(self, batch: dict[str, torch.Tensor], **kwargs) -> torch.Tensor:
+        return self.select_action(batch)[:, None]
+
+    def forward(self, batch: dict[str, torch.Tensor]):
+        raise DenseTactError(
+            "layer_gate is not trained: train its detector (layer_classifier) and its wrapped policy instead."
+        )
+
+    def get_optim_params(self) -> dict:
+        return {}
+
+
+def save_layer_gate(config: LayerGateConfig, directory: str | Path) -> Path:
+    """Write a gate folder for ``lerobot-rollout --policy.path=<directory>``: the config (with the input
+    and output features taken from the wrapped policy) and the gate's processors. Both policies are loaded
+    once here, so a wrong path fails now rather than on the robot."""
+    from .processor_layer_gate import make_layer_gate_pre_post_processors
+
+    directory = Path(directory)
+    policy = LayerGatePolicy(config)
+    policy.save_pretrained(directory)
+    for pipeline in make_layer_gate_pre_post_processors(policy.config):
+        pipeline.save_pretrained(directory)
+    return directory

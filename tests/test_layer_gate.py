@@ -1,0 +1,166 @@
+"""The layer_gate policy: rub, regrasp until the count is right, then hand over; tick by tick, and under
+the stock lerobot-rollout on the simulated gripper with a trained ACT behind it."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import LAYER_SIZE, LAYER_TRIAL
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+
+from lerobot_densetact.constants import TACTILE_SENSORS
+from lerobot_densetact.detector import LayerEstimate
+from lerobot_densetact.policies.layer_gate import LayerGateConfig, LayerGatePolicy, save_layer_gate
+from lerobot_densetact.processor import DetectorFeed
+from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
+
+FPS = 10
+
+
+class ScriptedDetector:
+    """The real detector's interface, answering ``answers[attempt - 1]`` once ``settle_at`` frames are seen
+    (the gate resets it once in its own reset, then at the start of every attempt)."""
+
+    def __init__(self, real, answers: list[int], settle_at: int = 30):
+        self.config, self.state_names, self.sensors = real.config, real.state_names, real.sensors
+        self.uses_state = real.uses_state
+        self.answers, self.settle_at = answers, settle_at
+        self.resets, self.frames = 0, 0
+
+    def reset(self):
+        self.resets += 1
+        self.frames = 0
+
+    def update_frames(self, images, state):
+        self.frames += 1
+        layers = self.answers[min(self.resets - 2, len(self.answers) - 1)]
+        probs = np.full(4, 0.1, dtype=np.float32)
+        probs[layers] = 0.7
+        settled = self.frames >= self.settle_at
+        return LayerEstimate(
+            probs, layers, 0.7, min(1.0, self.frames / self.settle_at), settled, self.frames, 0
+        )
+
+
+@pytest.fixture(scope="module")
+def gate_config(layer_act, layer_detector) -> LayerGateConfig:
+    return LayerGateConfig(
+        device="cpu",
+        wrapped_path=str(layer_act),
+        detector_path=str(layer_detector),
+        want_layers=1,
+        trial=DenseTactRubConfig(**LAYER_TRIAL),
+    )
+
+
+def frame_batch(t: int) -> dict:
+    g = torch.Generator().manual_seed(t)
+    h, w = LAYER_SIZE["height"], LAYER_SIZE["width"]
+    batch = {f"observation.images.{s}": torch.rand(1, 3, h, w, generator=g) for s in TACTILE_SENSORS}
+    batch[OBS_STATE] = torch.rand(1, 4, generator=g)
+    batch["task"] = [""]
+    return batch
+
+
+def test_the_gate_regrasps_until_the_count_is_right_then_hands_over(gate_config):
+    gate = LayerGatePolicy(gate_config)
+    detector = ScriptedDetector(gate.detector, answers=[2, 3, 1])  # wrong, wrong, right
+    gate.detector, gate.feed = detector, DetectorFeed(detector, gate_config.state_names)
+    gate.reset()
+    now = [0.0]
+    gate.clock = lambda: now[0]
+    phases, actions = [], []
+    for t in range(300):
+        actions.append(gate.select_action(frame_batch(t))[0])
+        phases.append((gate.attempt, gate.phase))
+        now[0] += 1 / FPS
+        if gate.phase == "handover" and len([p for p in phases if p[1] == "handover"]) == 10:
+            break
+    runs = [phases[0]] + [b for a, b in zip(phases, phases[1:], strict=False) if a != b]
+    rub, release = ("rub", "release")
+    assert runs == [
+        (1, "idle"), (1, "closing"), (1, rub), (1, release),
+        (2, "idle"), (2, "closing"), (2, rub), (2, release),
+        (3, "idle"), (3, "closing"), (3, rub), (3, "handover"),
+    ]  # fmt: skip
+    assert detector.resets == 1 + 3  # reset(), then one per attempt
+    # Each decision comes at the first rub tick with a settled estimate: frame 30 of its trial.
+    starts = [phases.index((a, "idle")) for a in (1, 2, 3)]
+    assert [
+        phases.index((a, d)) - s
+        for a, d, s in zip((1, 2, 3), (release, release, "handover"), starts, strict=True)
+    ] == [29, 29, 29]
+    # The regrasp release starts where the rub was and opens in release_s (5 ticks); the next trial starts open.
+    released, regrasp = phases.index((1, release)), phases.index((2, "idle"))
+    assert regrasp - released == 5
+    np.testing.assert_allclose(actions[released].numpy(), actions[released - 1].numpy())
+    last_rub, open_deg = actions[released].numpy(), np.degrees(gate.protocol.open_pose)
+    np.testing.assert_allclose(
+        actions[released + 4].numpy(), last_rub + 0.8 * (open_deg - last_rub), atol=1e-4
+    )
+    np.testing.assert_allclose(actions[regrasp].numpy(), open_deg, atol=1e-4)
+    # After the handover the actions are the wrapped ACT's, given the detector's probabilities.
+    handed = phases.index((3, "handover"))
+    assert not np.allclose(actions[handed].numpy(), actions[handed - 1].numpy(), atol=1e-3)
+    gate.reset()
+    assert (gate.phase, gate.attempt) == (None, 0)
+
+
+def test_the_gate_feeds_the_wrapped_policy_the_layer_feature(gate_config):
+    gate = LayerGatePolicy(gate_config)
+    seen = {}
+    real = gate.wrapped.select_action
+
+    def spy(batch):
+        seen.update(batch)
+        return real(batch)
+
+    gate.wrapped.select_action = spy
+    gate.estimate = gate.feed(frame_batch(0))
+    gate._wrapped_action(frame_batch(0))
+    np.testing.assert_allclose(seen[OBS_ENV_STATE][0].numpy(), gate.estimate.probabilities)
+
+
+ROLLOUT_S = 9.0
+
+
+@pytest.fixture(scope="module")
+def rollout_log(gate_config, tmp_path_factory) -> str:
+    """The log of `lerobot-rollout --strategy.type=base` with the gate on the simulated gripper (1 layer)."""
+    folder = save_layer_gate(gate_config, tmp_path_factory.mktemp("gate") / "layer_gate")
+    size = [f"--robot.{s}.{k}={v}" for s in TACTILE_SENSORS for k, v in LAYER_SIZE.items()]
+    cmd = [
+        str(Path(sys.executable).with_name("lerobot-rollout")),
+        "--strategy.type=base",
+        f"--policy.path={folder}",
+        "--policy.want_layers=1",
+        "--robot.type=densetact_gripper",
+        "--robot.port=sim",
+        "--robot.sim.layers=1",
+        *size,
+        f"--fps={FPS}",
+        f"--duration={ROLLOUT_S}",
+        "--device=cpu",
+        "--play_sounds=false",
+        "--return_to_initial_position=false",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, log[-6000:]
+    return log
+
+
+def test_lerobot_rollout_runs_the_gate_and_hands_over_to_act(rollout_log):
+    events = re.findall(r"layer_gate: tick (\d+): (\w[\w ]*)", rollout_log)
+    phases = [(int(t), p) for t, p in events if not p.startswith("attempt")]
+    names = [p for _, p in phases]
+    assert names == ["idle", "closing", "rub", "handover"], rollout_log[-4000:]
+    ticks = dict((p, t) for t, p in phases)
+    # 10 Hz ticks: closing after 0.5 s, the rub after 2.5 s, the handover at the 36th frame (a full window).
+    assert ticks["idle"] == 0 and 3 <= ticks["closing"] <= 6 and ticks["rub"] <= ticks["handover"] == 35
+    assert re.search(r"attempt 1: 1 layers \(p [\d.]+, 36 frames\), as wanted: handing over", rollout_log)
+    assert "Duration limit reached" in rollout_log
