@@ -8,6 +8,7 @@ import pytest
 
 from lerobot_densetact.cli.evaluate import main
 from lerobot_densetact.constants import STATE_FEATURES
+from lerobot_densetact.data.split import load_split
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.eval.baseline import rub_start, static_grasp_features
 from lerobot_densetact.eval.checkpoint import load_policy
@@ -101,3 +102,33 @@ def test_inputs_not_in_the_dataset_are_a_clear_error(checkpoint, noflow_dataset,
         main(argv)
     assert exit_info.value.code == 2
     assert "densetact prepare" in capsys.readouterr().err
+
+
+def test_the_training_dataset_is_known_by_its_fingerprint_not_its_name(root, checkpoint, tmp_path, capsys):
+    from fixtures.prepared import FixtureSpec, make_prepared_dataset
+
+    from lerobot_densetact.cli.evaluate import EvaluateConfig, PolicyRef, evaluate
+    from lerobot_densetact.cli.prepare import DatasetRef
+
+    argv = [f"--policy.path={checkpoint}", "--dataset.repo_id=local/small", f"--dataset.root={root}"]
+    with pytest.raises(SystemExit):
+        main([*argv, "--split=train", f"--output_dir={tmp_path}/o", "--update_checkpoint=false"])
+    assert "were used to train this model" in capsys.readouterr().err
+    # Another recording under the same name: its test episodes share indices with the training ones, and
+    # that is no reason to refuse it.
+    other = make_prepared_dataset(
+        tmp_path / "other", FixtureSpec(episodes_per_class=3, frames=20, seed=7), repo_id="local/small"
+    )
+    cfg = EvaluateConfig(
+        PolicyRef(str(checkpoint)),
+        DatasetRef("local/small", str(other)),
+        str(tmp_path / "o2"),
+        split="train",
+        tsne=False,
+        update_checkpoint=False,
+    )
+    results = evaluate(cfg)
+    assert (
+        results["n_episodes"] == len(load_split(other)["train"])
+        and results["dataset_fingerprint"] != results["trained_on"]["fingerprint"]
+    )

@@ -57,6 +57,7 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     from tqdm import tqdm
 
     from lerobot_densetact.constants import NUM_CLASSES
+    from lerobot_densetact.data.checks import dataset_fingerprint
     from lerobot_densetact.data.labels import parse_task
     from lerobot_densetact.data.reader import EpisodeReader
     from lerobot_densetact.data.split import load_split
@@ -82,11 +83,17 @@ def evaluate(cfg: EvaluateConfig) -> dict:
         raise DenseTactError(f"{root}/meta/split.json has no {cfg.split!r} split (it has {sorted(split)}).")
     episodes = sorted(int(e) for e in split[cfg.split])
     train_eps = sorted(int(e) for e in split.get("train", []))
-    overlap = sorted(set(model_cfg.train_episodes or []) & set(episodes))
+    fingerprint = dataset_fingerprint(root)
+    if model_cfg.dataset_fingerprint:
+        trained_here = model_cfg.dataset_fingerprint == fingerprint
+    else:  # a checkpoint from before fingerprints: the repo id is all it says
+        trained_here = model_cfg.dataset_repo_id == cfg.dataset.repo_id
+    overlap = sorted(set(model_cfg.train_episodes or []) & set(episodes)) if trained_here else []
     if overlap:
         raise DenseTactError(
-            f"Episodes {overlap[:10]} of the {cfg.split!r} split were used for training: evaluate on the "
-            f"dataset the model was trained on with its own split, or on held-out trials."
+            f"Episodes {overlap[:10]} of the {cfg.split!r} split of {cfg.dataset.repo_id!r} (fingerprint "
+            f"{fingerprint}) were used to train this model: evaluate on that dataset's held-out split "
+            f"(--split=test after `densetact prepare` made it), or on another dataset."
         )
     out_dir = (
         Path(cfg.output_dir)
@@ -121,6 +128,8 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     results = {
         "dataset": cfg.dataset.repo_id,
         "dataset_root": str(root),
+        "dataset_fingerprint": fingerprint,
+        "trained_on": {"dataset": model_cfg.dataset_repo_id, "fingerprint": model_cfg.dataset_fingerprint},
         "policy_path": str(cfg.policy.path),
         "split": cfg.split,
         "windows": cfg.windows,

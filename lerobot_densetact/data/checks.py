@@ -3,6 +3,7 @@ the problem and the fix, before anything is written or deleted."""
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 from pathlib import Path
 
@@ -11,6 +12,17 @@ from lerobot_densetact.data.labels import format_task, parse_task
 from lerobot_densetact.errors import DenseTactError
 
 IMAGE_FEATURES: dict[str, str] = {sensor: f"observation.images.{sensor}" for sensor in TACTILE_SENSORS}
+
+
+def dataset_fingerprint(root: str | Path) -> str:
+    """A short hash of a dataset's metadata (``meta/info.json`` and the per-episode rows, whose statistics
+    differ between any two recordings), so that a model knows the dataset it was trained on, whatever its
+    repo id or folder is called."""
+    digest = hashlib.sha256()
+    meta = Path(root) / "meta"
+    for path in [meta / "info.json", *sorted((meta / "episodes").glob("*/*.parquet"))]:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def resolve_root(repo_id: str, root: str | Path | None) -> Path:

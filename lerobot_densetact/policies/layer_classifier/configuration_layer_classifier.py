@@ -96,6 +96,7 @@ class LayerClassifierConfig(PreTrainedConfig):
 
     # Provenance, for the model card (filled from the dataset when training).
     dataset_repo_id: str | None = None
+    dataset_fingerprint: str | None = None  # data.checks.dataset_fingerprint of the training dataset
     flow_info: str | None = None  # the dataset's meta/flow.json, as JSON text
 
     # Training recipe: "fast" (AdamW; compared by benchmarks/bench_accuracy.py --runs default,paper_recipe) or "paper" (Adam 5e-5, state reset every 10

@@ -47,7 +47,8 @@ def make_model_card(
         "",
         "## Training data",
         "",
-        f"- Dataset: `{dataset or 'unknown'}`",
+        f"- Dataset: `{dataset or 'unknown'}`"
+        + (f" (fingerprint `{config.dataset_fingerprint}`)" if config.dataset_fingerprint else ""),
     ]
     if config.train_episodes is not None:
         lines.append(

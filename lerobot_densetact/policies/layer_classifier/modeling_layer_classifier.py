@@ -27,6 +27,7 @@ from lerobot_densetact.constants import (
     TACTILE_RIGHT,
     WRENCH_FEATURES,
 )
+from lerobot_densetact.data.checks import dataset_fingerprint
 from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.data.split import SPLIT_PATH, load_split
 from lerobot_densetact.data.stats import train_only_stats
@@ -370,6 +371,7 @@ class LayerClassifierPolicy(PreTrainedPolicy):
         if cfg.train_only_stats and cfg.train_episodes is not None and OBS_STATE in meta.stats:
             replace_state_stats(meta, cfg.train_episodes)
         cfg.dataset_repo_id = meta.repo_id
+        cfg.dataset_fingerprint = dataset_fingerprint(root)
         flow_json = root / "meta" / "flow.json"
         cfg.flow_info = flow_json.read_text() if flow_json.is_file() else None
 
