@@ -96,10 +96,19 @@ class LayerDetector:
         self.reset()
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, device: str = "cpu") -> LayerDetector:
+    def from_pretrained(
+        cls, path: str | Path, device: str = "cpu", torch_threads: int | None = 1
+    ) -> LayerDetector:
         """A detector from a layer_classifier checkpoint folder (``.../pretrained_model``), with the settling
-        threshold that ``densetact evaluate`` calibrated beside it, if any."""
+        threshold that ``densetact evaluate`` calibrated beside it, if any.
+
+        ``torch_threads`` sets torch's thread count for the whole process (None leaves it): the model's
+        passes on one frame are too small to share, and on a busy 2-core machine torch's default threads
+        spin against OpenCV's and made them 5 to 11 times slower (``benchmarks/results/detector.md``)."""
         from lerobot_densetact.eval.checkpoint import load_policy
+
+        if torch_threads is not None:
+            torch.set_num_threads(torch_threads)
 
         policy, pre = load_policy(path, device=device)
         return cls(policy, pre, Settling.load(path))
