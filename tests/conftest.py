@@ -54,7 +54,9 @@ def small_checkpoint(tmp_path_factory, small_dataset) -> Path:
 
 LAYER_TRIAL = {"idle_s": 0.5, "close_steps": 40, "rub_period_s": 2.0, "rub_periods": 2, "release_s": 0.5}
 LAYER_SIZE = {"width": 128, "height": 96}
-LAYER_WINDOW = {"n_frames": 8, "frame_stride": 5}  # a 36-frame window: settled 1.1 s into the 4 s rub
+# A 13-frame window: settled before the 4 s rub starts even when lerobot-rollout's loop on a loaded 2-core
+# machine gets only 4 of its 10 ticks a second, so the gate decides at the rub's first tick.
+LAYER_WINDOW = {"n_frames": 4, "frame_stride": 4}
 
 
 def _run(cmd: list[str], out: Path) -> None:

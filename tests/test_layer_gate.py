@@ -159,8 +159,12 @@ def test_lerobot_rollout_runs_the_gate_and_hands_over_to_act(rollout_log):
     phases = [(int(t), p) for t, p in events if not p.startswith("attempt")]
     names = [p for _, p in phases]
     assert names == ["idle", "closing", "rub", "handover"], rollout_log[-4000:]
-    ticks = dict((p, t) for t, p in phases)
-    # 10 Hz ticks: closing after 0.5 s, the rub after 2.5 s, the handover at the 36th frame (a full window).
-    assert ticks["idle"] == 0 and 3 <= ticks["closing"] <= 6 and ticks["rub"] <= ticks["handover"] == 35
-    assert re.search(r"attempt 1: 1 layers \(p [\d.]+, 36 frames\), as wanted: handing over", rollout_log)
+    ticks = {p: t for t, p in phases}
+    # Closing after 0.5 s, the rub after 2.5 s of the wall clock (ticks are 10 Hz at best); the detector's
+    # 13-frame window is full by then, so the count is taken at the rub's first tick.
+    assert ticks["idle"] == 0 and ticks["closing"] >= 2 and ticks["handover"] == ticks["rub"] >= 12
+    decision = re.search(
+        r"attempt 1: 1 layers \(p ([\d.]+), (\d+) frames\), as wanted: handing over", rollout_log
+    )
+    assert decision and int(decision.group(2)) == ticks["rub"] + 1, rollout_log[-4000:]
     assert "Duration limit reached" in rollout_log

@@ -22,7 +22,7 @@ from lerobot_densetact.processor import (
     add_layer_step,
 )
 
-FRAMES = 40  # past the 36-frame window, so that the window slides too
+FRAMES = 16  # past the 13-frame window, so that the window slides too
 
 
 @pytest.fixture(scope="module")

@@ -158,6 +158,12 @@ class LayerGatePolicy(PreTrainedPolicy):
             return self._action(self.protocol.release_pose(self._release_fraction(), self._release_from))
         self.estimate = est = self.feed(batch)
         stage = self.protocol.phase_at(self.rub.trial_time_s)
+        if stage == "release" and self.phase == "rub":
+            logger.info(
+                f"layer_gate: attempt {self.attempt}: the rub ended with no settled estimate ({est.seen:.0%} of "
+                "the detector's window seen): regrasping"
+            )
+        self._set_phase(stage)
         if stage == "rub" and est.settled:
             what = f"{est.layers} layers (p {est.confidence:.2f}, {est.frames} frames)"
             if est.layers == self.config.want_layers:
@@ -171,12 +177,6 @@ class LayerGatePolicy(PreTrainedPolicy):
             self._release_start, self._release_from = self.clock(), self._pose
             self._set_phase(RELEASE)
             return self._action(self.protocol.release_pose(0.0, self._release_from))
-        if stage == "release" and self.phase == "rub":
-            logger.info(
-                f"layer_gate: attempt {self.attempt}: the rub ended with no settled estimate ({est.seen:.0%} of "
-                "the detector's window seen): regrasping"
-            )
-        self._set_phase(stage)
         return self._action(self.protocol.pose_at(self.rub.trial_time_s))
 
     def _release_fraction(self) -> float:
