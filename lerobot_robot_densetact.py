@@ -6,7 +6,7 @@ fast reader (``lerobot_densetact.data.reader.install_fast_reader``), so that sto
 not starved by its data loader.
 """
 
-from lerobot_densetact import cameras, policies, robots, teleoperators  # noqa: F401
+from lerobot_densetact import cameras, head, policies, robots, teleoperators  # noqa: F401
 from lerobot_densetact.data.reader import install_fast_reader
 
 install_fast_reader()

@@ -17,8 +17,8 @@ from lerobot_densetact.data.split import load_split
 from lerobot_densetact.detector import LayerDetector, Settling
 from lerobot_densetact.detector.settling import calibrate_settling, write_calibration
 from lerobot_densetact.errors import DenseTactError
-from lerobot_densetact.eval.checkpoint import load_policy
 from lerobot_densetact.eval.predict import window
+from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
 from lerobot_densetact.tactile.flow import FlowComputer
 
 WIDTH, HEIGHT = 128, 96

@@ -11,7 +11,7 @@ from lerobot_densetact.constants import STATE_FEATURES
 from lerobot_densetact.data.split import load_split
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.eval.baseline import rub_start, static_grasp_features
-from lerobot_densetact.eval.checkpoint import load_policy
+from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
 
 
 @pytest.fixture

@@ -29,11 +29,14 @@ def test_discovery_shim_registers_every_part_with_lerobot():
         "from lerobot.cameras.configs import CameraConfig\n"
         "from lerobot.configs.policies import PreTrainedConfig\n"
         "from lerobot.datasets.dataset_reader import DatasetReader\n"
+        "from lerobot.processor import ProcessorStepRegistry\n"
         "from lerobot.robots.config import RobotConfig\n"
         "from lerobot.teleoperators.config import TeleoperatorConfig\n"
         "print(RobotConfig.get_choice_class('densetact_gripper').__name__,\n"
         "      TeleoperatorConfig.get_choice_class('densetact_rub').__name__,\n"
         "      PreTrainedConfig.get_choice_class('layer_classifier').__name__,\n"
+        "      PreTrainedConfig.get_choice_class('layer_gate').__name__,\n"
+        "      ProcessorStepRegistry.get('densetact_layer_probabilities').__name__,\n"
         "      CameraConfig.get_choice_class('densetact').__name__,\n"
         "      getattr(DatasetReader._load_hf_dataset, '_densetact_fast', False))\n"
     )
@@ -42,6 +45,8 @@ def test_discovery_shim_registers_every_part_with_lerobot():
         "DenseTactGripperConfig",
         "DenseTactRubConfig",
         "LayerClassifierConfig",
+        "LayerGateConfig",
+        "LayerProbabilitiesStep",
         "DenseTactCameraConfig",
         "True",
     ]

@@ -77,7 +77,7 @@ def add_layers(cfg: AddLayersConfig) -> AddLayersResult:
     from lerobot_densetact.data.prepare import episode_jobs
     from lerobot_densetact.data.reader import EpisodeReader
     from lerobot_densetact.detector import LayerDetector
-    from lerobot_densetact.processor import LAYER_FEATURE, LAYER_NAMES, LAYER_STEP
+    from lerobot_densetact.head import LAYER_FEATURE, LAYER_NAMES, LAYER_STEP
 
     start = time.perf_counter()
     if not cfg.dataset.repo_id:

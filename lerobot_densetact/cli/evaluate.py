@@ -62,10 +62,11 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     from lerobot_densetact.data.reader import EpisodeReader
     from lerobot_densetact.data.split import load_split
     from lerobot_densetact.eval.baseline import static_grasp_baseline, static_grasp_features
-    from lerobot_densetact.eval.checkpoint import load_policy, write_results_beside_checkpoint
+    from lerobot_densetact.eval.checkpoint import write_results_beside_checkpoint
     from lerobot_densetact.eval.metrics import metrics
     from lerobot_densetact.eval.plots import plot_confusion, plot_tsne
     from lerobot_densetact.eval.predict import WINDOWS, predict_episode
+    from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
 
     if not cfg.policy.path:
         raise DenseTactError("Give the checkpoint with --policy.path=<.../pretrained_model>.")

@@ -105,7 +105,7 @@ class LayerDetector:
         ``torch_threads`` sets torch's thread count for the whole process (None leaves it): the model's
         passes on one frame are too small to share, and on a busy 2-core machine torch's default threads
         spin against OpenCV's and made them 5 to 11 times slower (``benchmarks/results/detector.md``)."""
-        from lerobot_densetact.eval.checkpoint import load_policy
+        from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
 
         if torch_threads is not None:
             torch.set_num_threads(torch_threads)

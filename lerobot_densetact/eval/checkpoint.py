@@ -1,4 +1,4 @@
-"""A trained checkpoint in, a ready policy out; the test results written back beside it."""
+"""The test results written back beside the checkpoint they were measured on."""
 
 from __future__ import annotations
 
@@ -6,39 +6,7 @@ import json
 import logging
 from pathlib import Path
 
-from lerobot_densetact.errors import DenseTactError
-
 logger = logging.getLogger(__name__)
-
-
-def load_policy(path: str | Path, device: str = "cpu"):
-    """The policy (in eval mode) and its saved preprocessor; a DenseTactError names what is wrong."""
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig, LayerClassifierPolicy
-
-    path = Path(path)
-    if not path.is_dir():
-        raise DenseTactError(
-            f"No checkpoint folder at {path} (expected .../checkpoints/<step>/pretrained_model)."
-        )
-    for name in ("config.json", "model.safetensors", "policy_preprocessor.json"):
-        if not (path / name).is_file():
-            raise DenseTactError(f"The checkpoint at {path} has no {name}: it is incomplete.")
-    try:
-        config = LayerClassifierConfig.from_pretrained(path, cli_overrides=[f"--device={device}"])
-        policy = LayerClassifierPolicy.from_pretrained(path, config=config)
-        pre, _ = make_pre_post_processors(
-            config, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}}
-        )
-    except Exception as err:  # safetensors, JSON and draccus errors all mean an unreadable checkpoint
-        raise DenseTactError(
-            f"The checkpoint at {path} is corrupt or not a layer_classifier checkpoint: {type(err).__name__}: {err}"
-        ) from err
-    if config.type != "layer_classifier":
-        raise DenseTactError(f"The checkpoint at {path} is a {config.type!r} policy, not a layer_classifier.")
-    policy.eval()
-    return policy, pre
 
 
 def write_results_beside_checkpoint(policy, path: Path, results: dict) -> None:

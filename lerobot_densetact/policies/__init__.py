@@ -1,4 +1,4 @@
-"""LeRobot policies of the project; importing registers them with ``PreTrainedConfig``."""
+"""LeRobot policies of the project; importing registers them with ``PreTrainedConfig``. The ``layer_gate``
+policy, which wraps another policy and the detector, sits above them in ``lerobot_densetact.head``."""
 
-# layer_gate's import also registers the densetact_layer_probabilities processor step.
-from . import layer_classifier, layer_gate  # noqa: F401
+from . import layer_classifier  # noqa: F401

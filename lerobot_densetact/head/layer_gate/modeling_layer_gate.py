@@ -29,7 +29,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_densetact.constants import TACTILE_SENSORS
 from lerobot_densetact.errors import DenseTactError
-from lerobot_densetact.processor import LAYER_FEATURE, DetectorFeed
+from lerobot_densetact.head.layer_probabilities import LAYER_FEATURE, DetectorFeed
 from lerobot_densetact.teleoperators.rubbing import DenseTactRub
 
 from .configuration_layer_gate import LAYER_GATE, LayerGateConfig
