@@ -1,6 +1,7 @@
 """The gripper on the simulator, through its real driver stack: features, force-limited closing, errors."""
 
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -286,3 +287,39 @@ def test_calibration_without_a_terminal_says_it_needs_one(tmp_path, monkeypatch)
             robot.calibrate()
     finally:
         robot.disconnect()
+
+
+def test_each_recorded_episode_is_a_new_trial_drawn_from_its_index(tmp_path):
+    """Under lerobot-record the simulator puts a fresh stack in the gripper at each episode's first frame,
+    drawn from the session's seed and the episode's index: a resumed recording goes on with new trials."""
+    from lerobot_densetact.sim.session import trial_seed
+
+    class Recording:  # what the simulator reads of LeRobot's dataset: how many episodes it holds
+        def __init__(self, num_episodes):
+            self.num_episodes = num_episodes
+
+    def record_loop(robot, dataset):  # named and laid out as LeRobot's loop, whose call the simulator finds
+        start_episode_t = time.perf_counter()  # noqa: F841  (read from this frame)
+        seeds = []
+        for _ in range(2):
+            robot.get_observation()
+            seeds.append(robot.sim.world.seed)
+        return seeds
+
+    robot = DenseTactGripper(gripper_config(tmp_path, layers=2, seed=3))
+    robot.connect()
+    try:
+        first = record_loop(robot, Recording(0))
+        reset = record_loop(robot, None)  # a reset period: the same stack stays
+        second = record_loop(robot, Recording(1))
+    finally:
+        robot.disconnect()
+    assert first == [trial_seed(3, "cloth", 2, 0)] * 2  # one trial for the whole episode
+    assert reset == first[:1] * 2
+    assert second == [trial_seed(3, "cloth", 2, 1)] * 2 != first
+    resumed = DenseTactGripper(gripper_config(tmp_path, layers=2, seed=3))
+    resumed.connect()
+    try:
+        assert record_loop(resumed, Recording(1)) == second  # --resume: episode 1 is the same trial again
+    finally:
+        resumed.disconnect()

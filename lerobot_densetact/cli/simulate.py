@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from queue import Empty
 
-import numpy as np
 from lerobot.configs.video import RGBEncoderConfig
 from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.aggregate import aggregate_datasets
@@ -37,6 +36,7 @@ from lerobot_densetact.robots.densetact_gripper import (
     DenseTactSimConfig,
 )
 from lerobot_densetact.sim import MATERIALS
+from lerobot_densetact.sim.session import trial_seed
 from lerobot_densetact.teleoperators.rubbing import DenseTactRub, DenseTactRubConfig
 
 logger = logging.getLogger(__name__)
@@ -93,12 +93,6 @@ class SimulateConfig:
             raise DenseTactError(
                 f"width, height and fps must be positive, got {self.width}x{self.height} at {self.fps}."
             )
-
-
-def trial_seed(seed: int, material: str, layers: int, episode: int) -> int:
-    """A seed per trial, so that each trial draws its own friction, placement and lighting."""
-    entropy = [seed, layers, episode, sum(ord(c) for c in material)]
-    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
 def simulate(cfg: SimulateConfig) -> LeRobotDataset:

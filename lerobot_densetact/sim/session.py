@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from lerobot_densetact.constants import TACTILE_LEFT, TACTILE_RIGHT
+from lerobot_densetact.recording import current_record_loop_call
 
 from .virtual_dynamixel import (
     VirtualDynamixelBus,
@@ -44,6 +45,12 @@ _COPIED_SETTINGS = (
 _SIDES = {TACTILE_LEFT: "left", TACTILE_RIGHT: "right"}
 
 
+def trial_seed(seed: int, material: str, layers: int, episode: int) -> int:
+    """A seed per trial, so that each trial draws its own friction, placement and lighting."""
+    entropy = [seed, layers, episode, sum(ord(c) for c in material)]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+
+
 class SimSession:
     def __init__(
         self,
@@ -65,6 +72,8 @@ class SimSession:
         self._lockstep_time = 0.0
         self._world_t0 = 0.0
         self._closed = False
+        self.material, self.layers, self.seed = material, layers, seed
+        self._record_call: tuple | None = None
         self.world = World(material, layers, seed, width=width, height=height, physics_hz=physics_hz)
         self.bus = VirtualDynamixelBus(self.world.motors, before_access=self.sync, lock=self.lock)
         # Physics runs here, not in the bus thread, so that a packet is answered within the driver's timeout
@@ -152,7 +161,17 @@ class SimSession:
         return SimFrameSource(self, _SIDES[sensor], fps, with_wrench=sensor == TACTILE_LEFT)
 
     def before_observation(self) -> None:
-        """Video encoding may have made the recording thread real-time (see ``leave_realtime_scheduling``)."""
+        """Under `lerobot-record`, a new episode is a new trial, as a person re-placing the stack between
+        episodes makes it: drawn from the session's seed and the episode's index, so that a recording and
+        its ``--resume`` give every episode a trial of its own, the same on every run. And video encoding
+        may have made the recording thread real-time (see ``leave_realtime_scheduling``)."""
+        call = current_record_loop_call()
+        if call is not None and call.recording and call.identity != self._record_call:
+            self._record_call = call.identity
+            episode = call.episode_index or 0
+            self.new_trial(
+                self.material, self.layers, trial_seed(self.seed, self.material, self.layers, episode)
+            )
         leave_realtime_scheduling()
 
     def describe_bus(self) -> str:

@@ -5,18 +5,13 @@ the teleoperator's clock: the whole closing trajectory, since it sees no force; 
 protocol's force stop and holds the proximal joints from there. The simulator runs the same schedule.
 
 `lerobot-record` has no per-episode hook and gives a teleoperator no observation, yet every recorded
-episode must hold one whole trial from its first frame. The one exact signal of an episode start is the
-recording loop itself: each episode is one call of ``lerobot.scripts.lerobot_record.record_loop`` with a
-dataset, each reset period one call without. :func:`_record_loop_phase` reads which call is asking (its
-frame, one level up) and the trial restarts when a new recording call begins. That holds across a
-multi-episode session, a re-recorded episode (the re-record starts a fresh recording call) and an episode
-ended early. The same look checks the episode's task string, its label, before the first frame is
-written (`--dataset.single_task="cloth: 2 layers"`). During a reset period the gripper opens and stays open. Anywhere else (`lerobot-teleoperate`,
+episode must hold one whole trial from its first frame: the trial restarts when a new call of its
+recording loop begins (:mod:`lerobot_densetact.recording`). The same look checks the episode's task
+string, its label, before the first frame is written (`--dataset.single_task="cloth: 2 layers"`). During a reset period the gripper opens and stays open. Anywhere else (`lerobot-teleoperate`,
 `densetact simulate`) the trial runs from the first action, or from :meth:`DenseTactRub.start_trial`.
 """
 
 import math
-import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -27,6 +22,7 @@ from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot_densetact.constants import POSITION_FEATURES
 from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.protocol import TrialProtocol
+from lerobot_densetact.recording import current_record_loop_call
 
 from .config_rubbing import DenseTactRubConfig
 
@@ -37,15 +33,6 @@ def trial_pose(config: DenseTactRubConfig | TrialProtocol, t: float) -> np.ndarr
     last command, then the open pose."""
     protocol = config.protocol if isinstance(config, DenseTactRubConfig) else config
     return protocol.pose_at(t)
-
-
-def _record_loop_phase() -> tuple[Any, bool, str | None] | None:
-    """(an identity of the calling `record_loop` call, whether it records, its task) or None outside one."""
-    frame = sys._getframe(2)  # 0: here, 1: get_action, 2: its caller
-    if frame.f_code.co_name == "record_loop" and "start_episode_t" in frame.f_locals:
-        recording = frame.f_locals.get("dataset") is not None
-        return (id(frame), frame.f_locals["start_episode_t"]), recording, frame.f_locals.get("single_task")
-    return None
 
 
 class DenseTactRub(Teleoperator):
@@ -99,12 +86,12 @@ class DenseTactRub(Teleoperator):
         return None if self._t0 is None else round(self.clock() - self._t0, 6)
 
     def get_action(self) -> dict[str, float]:
-        phase = _record_loop_phase()
-        if phase is not None and phase[0] != self._loop:
-            self._loop = phase[0]
-            if phase[1]:
+        call = current_record_loop_call()
+        if call is not None and call.identity != self._loop:
+            self._loop = call.identity
+            if call.recording:
                 # The task string is the episode's label: refuse it before the first frame is written.
-                parse_task(phase[2] or "")
+                parse_task(call.task or "")
                 self.start_trial()
             else:
                 self._holding_open = True
