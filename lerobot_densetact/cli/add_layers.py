@@ -114,12 +114,11 @@ def add_layers(cfg: AddLayersConfig) -> AddLayersResult:
                 f"{detector.state_names}. Use a detector trained on recordings of this gripper."
             )
         take = [names.index(n) for n in detector.state_names]
-    checks.make_room(output_root, cfg.overwrite, source_root=source_root)
-
     if cfg.rollout_state and not set(POSITION_FEATURES) <= set(names):
         raise DenseTactError(
             f"--rollout_state=true keeps {list(POSITION_FEATURES)} of observation.state, which holds {names}."
         )
+    checks.make_room(output_root, cfg.overwrite, source_root=source_root)  # the last check: it may delete
     reader = EpisodeReader(source_root, [OBS_STATE]) if names else None
     probs: dict[int, np.ndarray] = {}
     positions: dict[int, np.ndarray] = {}
