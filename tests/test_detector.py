@@ -15,7 +15,7 @@ from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.data.reader import EpisodeReader
 from lerobot_densetact.data.split import load_split
 from lerobot_densetact.detector import LayerDetector, Settling
-from lerobot_densetact.detector.settling import calibrate_settling, write_calibration
+from lerobot_densetact.detector.settling import calibrate_settling, stream_episode, write_calibration
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.eval.predict import window
 from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
@@ -54,14 +54,21 @@ def test_each_estimate_is_the_classifier_on_the_window_seen_so_far(policy_and_pr
     span = policy.config.window_span
     length = len(episode[OBS_STATE])
     assert length > span + 3  # the test covers the first window and a sliding one
+    estimates = []
     for t in range(length):
         estimate = detector.update_flow(_flows(episode, t), episode[OBS_STATE][t])
+        estimates.append(estimate)
         start = max(0, t + 1 - span)
         expected = _model_on(policy, pre, episode, start, t + 1)
         np.testing.assert_allclose(estimate.probabilities, expected, atol=1e-5, err_msg=f"frame {t}")
         assert estimate.layers == int(expected.argmax())
         assert estimate.seen == pytest.approx(min(1.0, (t + 1) / span))
         assert estimate.frames == t + 1 and estimate.bridged == 0
+    # The calibration's batched replay of a recorded episode gives the same estimates.
+    flows = {s: episode[FLOW_FEATURES[s]] for s in TACTILE_SENSORS}
+    batched, first_window = stream_episode(detector, flows, episode[OBS_STATE])
+    np.testing.assert_allclose(batched, np.stack([e.probabilities for e in estimates]), atol=1e-5)
+    assert first_window == span
     detector.reset()
     first = detector.update_flow(_flows(episode, 0), episode[OBS_STATE][0])
     np.testing.assert_allclose(first.probabilities, _model_on(policy, pre, episode, 0, 1), atol=1e-5)
@@ -177,30 +184,21 @@ def test_settling_keeps_the_full_window_accuracy_on_its_trials(small_dataset, po
     assert calibration.episodes == len(episodes)
     assert calibration.settled_accuracy >= calibration.full_window_accuracy
     span = policy.config.window_span
-    runs = []
+    runs = []  # each trial's estimates over its first window: (layers, confidence, seen) per frame
     for flows, state, label in data:
-        detector.reset()
+        probs, _ = stream_episode(detector, flows, state)  # what the detector gives frame by frame
         runs.append(
-            (
-                [detector.update_flow({s: f[t] for s, f in flows.items()}, state[t]) for t in range(span)],
-                label,
-            )
+            ([(int(p.argmax()), float(p.max()), (t + 1) / span) for t, p in enumerate(probs[:span])], label)
         )
 
     def first_settled_accuracy(threshold: float) -> float:
         settling = Settling(threshold)
-        return float(
-            np.mean(
-                [
-                    next(e for e in ests if settling.settled(e.confidence, e.seen)).layers == label
-                    for ests, label in runs
-                ]
-            )
-        )
+        firsts = [next(k for k, conf, seen in ests if settling.settled(conf, seen)) for ests, _ in runs]
+        return float(np.mean([k == label for k, (_, label) in zip(firsts, runs, strict=True)]))
 
     # Acting on the first settled estimate costs no accuracy on these trials, and any lower threshold would.
     assert first_settled_accuracy(calibration.threshold) == pytest.approx(calibration.settled_accuracy)
-    lower = [e.confidence for ests, _ in runs for e in ests if e.confidence < calibration.threshold]
+    lower = [conf for ests, _ in runs for _, conf, _ in ests if conf < calibration.threshold]
     if lower:
         assert first_settled_accuracy(max(lower)) < calibration.full_window_accuracy
     write_calibration(tmp_path, calibration)

@@ -15,6 +15,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from lerobot.utils.constants import OBS_STATE
+
+from lerobot_densetact.constants import FLOW_FEATURES
 
 from .layer_detector import SETTLING_FILE, LayerDetector
 
@@ -29,19 +33,36 @@ class Calibration:
     fps: float
 
 
-def stream_episode(detector: LayerDetector, flows: dict[str, np.ndarray], state: np.ndarray | None):
-    """(probabilities (T, 4), frames of the first window) of one recorded episode fed frame by frame."""
-    detector.reset()
+@torch.no_grad()
+def stream_episode(
+    detector: LayerDetector, flows: dict[str, np.ndarray], state: np.ndarray | None, batch_size: int = 64
+) -> tuple[np.ndarray, int]:
+    """(probabilities (T, 4), frames of the first window) of one recorded episode: at every frame what
+    :meth:`LayerDetector.update_flow` gives when fed the episode frame by frame, computed in batches (every
+    frame's token in one pass, then the windows, ``batch_size`` at a time)."""
+    cfg, model = detector.config, detector.policy.model
     length = len(next(iter(flows.values())))
-    probs = np.stack(
-        [
-            detector.update_flow(
-                {s: f[t] for s, f in flows.items()}, None if state is None else state[t]
-            ).probabilities
-            for t in range(length)
-        ]
-    )
-    return probs, min(length, detector.config.window_span)
+    batch: dict = {
+        FLOW_FEATURES[s]: torch.from_numpy(np.asarray(flows[s], np.float32)).unsqueeze(1)
+        for s in detector.sensors
+    }
+    if detector.uses_state:
+        batch[OBS_STATE] = torch.from_numpy(np.asarray(state, np.float32)).unsqueeze(1)
+    batch["task"] = [""] * length
+    tokens = model.tokens(detector.preprocessor(batch))[0][:, 0]  # (T, token_dim): frames are independent
+    n, stride, span = cfg.n_frames, cfg.frame_stride, cfg.window_span
+    windows, valid = tokens.new_zeros(length, n, tokens.shape[-1]), torch.zeros(length, n, dtype=torch.bool)
+    for t in range(length):  # the windows LayerDetector._estimate picks
+        idx = torch.arange(0, t + 1, stride) if t < span else torch.arange(t + 1 - span, t + 1, stride)
+        windows[t, : len(idx)] = tokens[idx]
+        valid[t, : len(idx)] = True
+    probs = [
+        torch.softmax(
+            model.head(model.embed_tokens(windows[i : i + batch_size], valid[i : i + batch_size])), dim=-1
+        )
+        for i in range(0, length, batch_size)
+    ]
+    return torch.cat(probs).cpu().numpy(), min(length, span)
 
 
 def calibrate_settling(
