@@ -309,9 +309,9 @@ def emit_datasets(
     """Simulated recorded datasets with raw (PNG) and video (AV1 default) frames, and their prepared copies."""
     from lerobot.datasets import LeRobotDataset
 
+    from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
     from lerobot_densetact.constants import POSITION_FEATURES, STATE_FEATURES
     from lerobot_densetact.data.labels import format_task
-    from lerobot_densetact.data.prepare import prepare_dataset
 
     trials = [(k, s) for s in range(trials_per_class) for k in range(4)]
     roots = {}
@@ -351,8 +351,8 @@ def emit_datasets(
                 )
             ds.save_episode()
         ds.finalize()
-        prepared = prepare_dataset(
-            f"bench/recorded_{kind}", root, method=method, overwrite=True, progress=True
+        prepared = prepare(
+            PrepareConfig(DatasetRef(f"bench/recorded_{kind}", str(root)), method=method, overwrite=True)
         )
         roots[kind] = str(prepared.root)
     return roots

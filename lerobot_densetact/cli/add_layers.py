@@ -53,7 +53,9 @@ class AddLayersResult:
     seconds: float
 
 
-def stream_episode(detector, sources: dict, state: np.ndarray | None, episode: int, length: int, fps: int):
+def episode_probabilities(
+    detector, sources: dict, state: np.ndarray | None, episode: int, length: int, fps: int
+):
     """(length, 4) float32: the detector's probabilities after each frame of one episode, from its start."""
     detector.reset()
     frames = {sensor: source.frames(episode, length, fps) for sensor, source in sources.items()}
@@ -126,7 +128,7 @@ def add_layers(cfg: AddLayersConfig) -> AddLayersResult:
     with tqdm(total=meta.total_frames, desc="layers", unit="frame", disable=not cfg.progress) as bar:
         for job in jobs:
             state = reader.episode(job.episode_index)[OBS_STATE] if reader is not None else None
-            probs[job.episode_index] = stream_episode(
+            probs[job.episode_index] = episode_probabilities(
                 detector,
                 job.sources,
                 None if take is None else state[:, take],
