@@ -103,8 +103,7 @@ def add_layers(cfg: AddLayersConfig) -> AddLayersResult:
             f"The dataset at {source_root} already has {LAYER_FEATURE}: add-layers would overwrite it. Use "
             "the recorded dataset (without it) as --dataset.root."
         )
-    if not meta.total_episodes:
-        raise DenseTactError(f"The dataset at {source_root} has no episodes. Record some first.")
+    checks.require_episodes(meta)
     detector = LayerDetector.from_pretrained(cfg.detector_path, device="cpu")
     names = list((meta.features.get(OBS_STATE) or {}).get("names") or [])
     take = None

@@ -139,7 +139,7 @@ def prepare(cfg: PrepareConfig):
         root=output_root,
         repo_id=output_repo_id,
         num_episodes=len(tasks),
-        num_frames=int(sum(int(n) for n in meta.episodes["length"])),
+        num_frames=meta.total_frames,
         method=flow_method.name,
         split=split,
         seconds=time.perf_counter() - start,

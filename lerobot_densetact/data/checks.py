@@ -63,13 +63,18 @@ def check_tactile_features(features: dict, root: Path) -> None:
             )
 
 
-def episode_tasks(meta) -> dict[int, str]:
-    """Episode index -> its task string; an error when there is no episode, or one has none or several."""
+def require_episodes(meta) -> None:
+    """An error when the dataset holds no saved episode."""
     if not meta.total_episodes or meta.episodes is None:
         raise DenseTactError(
             f"The dataset at {meta.root} has no saved episode (a recording stopped before its first episode "
             f"was saved leaves one like this). Record at least one episode per class, with a new --dataset.root."
         )
+
+
+def episode_tasks(meta) -> dict[int, str]:
+    """Episode index -> its task string; an error when there is no episode, or one has none or several."""
+    require_episodes(meta)
     out = {}
     for row in meta.episodes:
         tasks = list(row["tasks"])

@@ -30,25 +30,13 @@ from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE, POLICY_PREPROCESSOR_DEFAULT_NAME
 
-from lerobot_densetact.constants import NUM_CLASSES, POSITION_FEATURES, WRENCH_FEATURES
+from lerobot_densetact.constants import NUM_CLASSES, POSITION_FEATURES
 from lerobot_densetact.errors import DenseTactError
 
 LAYER_FEATURE = OBS_ENV_STATE
 LAYER_NAMES: list[str] = [f"p_{k}_layers" for k in range(NUM_CLASSES)]
 LAYER_STEP = "densetact_layer_probabilities"
 ADD_LAYERS_HINT = "write the feature into the dataset with `densetact add-layers` and train on that copy"
-
-
-def read_state_names(config) -> list[str]:
-    """The ``observation.state`` entries a layer classifier reads: the wrench and/or the joint angles."""
-    from lerobot_densetact.policies.layer_classifier.configuration_layer_classifier import JOINTS, WRENCH
-
-    names: list[str] = []
-    if WRENCH in config.inputs:
-        names += WRENCH_FEATURES
-    if JOINTS in config.inputs:
-        names += POSITION_FEATURES
-    return names
 
 
 def image_to_frame(image: torch.Tensor) -> np.ndarray:
@@ -71,7 +59,7 @@ class DetectorFeed:
     def __init__(self, detector, state_names: list[str]):
         self.detector = detector
         self.state_names = list(state_names)
-        needed = read_state_names(detector.config) if detector.uses_state else []
+        needed = detector.config.state_inputs
         missing = [n for n in needed if n not in self.state_names]
         if missing:
             raise DenseTactError(

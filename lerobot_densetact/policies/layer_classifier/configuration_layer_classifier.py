@@ -14,7 +14,14 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import OBS_STATE
 
-from lerobot_densetact.constants import FLOW_FEATURES, NUM_CLASSES, TACTILE_LEFT, TACTILE_RIGHT
+from lerobot_densetact.constants import (
+    FLOW_FEATURES,
+    NUM_CLASSES,
+    POSITION_FEATURES,
+    TACTILE_LEFT,
+    TACTILE_RIGHT,
+    WRENCH_FEATURES,
+)
 from lerobot_densetact.errors import PREPARE_HINT, DenseTactError
 
 from .optim import PeriodicResetAdamConfig
@@ -152,6 +159,14 @@ class LayerClassifierConfig(PreTrainedConfig):
     @property
     def uses_state(self) -> bool:
         return WRENCH in self.inputs or JOINTS in self.inputs
+
+    @property
+    def state_inputs(self) -> list[str]:
+        """The ``observation.state`` entries that ``inputs`` read: the wrench and/or the joint angles."""
+        return [
+            *(WRENCH_FEATURES if WRENCH in self.inputs else ()),
+            *(POSITION_FEATURES if JOINTS in self.inputs else ()),
+        ]
 
     @property
     def input_keys(self) -> list[str]:
