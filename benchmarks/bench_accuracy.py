@@ -1,27 +1,50 @@
-"""Accuracy of the layer classifier and its ablations on simulated trials, at the scale 2 cores afford.
+"""Accuracy of the layer classifier and its ablations on simulated trials, with intervals, at the scale 2 cores afford.
 
-    .venv/bin/python benchmarks/bench_accuracy.py --data data/cloth_sim20_flow [data/paper_sim20_flow] \
-        [--runs default,no_flow,...] [--steps 150] [--seeds 1] [--out benchmarks/results/accuracy_cloth]
+    .venv/bin/python benchmarks/bench_accuracy.py --data data/cloth_sim40_flow [data/paper_sim40_flow] \
+        [--runs default,paper_recipe,...] [--split-seeds 3] [--steps 150] [--threads 1] \
+        [--decision-times 2,4,8,12,16] [--out benchmarks/results/accuracy_cloth40]
+    .venv/bin/python benchmarks/bench_accuracy.py --merge A.json B.json --out benchmarks/results/accuracy_cloth40 \
+        [--plot docs/images/decision_time.png]
 
 Datasets come from ``densetact simulate`` + ``densetact prepare`` (see docs/classifier.md for the exact
 commands). Training here is lerobot-train's loop without its process and logging overhead: the same policy
-(``make_policy`` with the dataset's metadata, so the split, train-only stats and ``drop_n_last_frames`` are
+(``make_policy`` with the dataset's metadata, so ``drop_n_last_frames`` and the train-only state stats are
 adopted as in lerobot-train), the same optimizer presets, windows sampled like lerobot-train's sampler (a
-random training episode, a start frame uniform in ``[0, len - drop_n_last_frames)``). Model selection uses
-the *val* episodes (evaluated every ``--eval-every`` steps, first best kept); reported is that model's
-accuracy on the *test* episodes, each classified from its window at frame 0 as ``densetact evaluate`` does.
-Also reported: the static-grasp kNN baseline of ``densetact evaluate`` on the same split. The training
-recipes are compared as runs: ``--runs default,paper_recipe``; the paper's recipe gets 4 times the steps
-and evaluation interval, so that with its batch of 2 it sees as many windows as the default with 8.
+random training episode, a start frame uniform in ``[0, len - drop_n_last_frames)``).
+
+Split seeds. ``--split-seeds K`` re-splits the same prepared episodes K times with the project's own
+per-class stratified split (``data.split.make_split``, seeds 0..K-1; seed 0 is the split ``densetact
+prepare`` writes by default, checked). The policy adopts the dataset's ``meta/split.json`` when it is built,
+so each run then overrides, in memory only, the split on the policy's config (train / holdout episodes,
+``drop_n_last_frames``) and recomputes the ``observation.state`` normalisation from that split's training
+episodes with the project's ``train_only_stats``; nothing in the dataset is rewritten. Run ``k`` uses split
+seed ``k`` and torch / sampling seed ``k``.
+
+Model selection uses the split's *val* episodes (evaluated every ``--eval-every`` steps, first best kept);
+reported is that model's accuracy on the *test* episodes, each classified from its window at frame 0 as
+``densetact evaluate`` does. Every accuracy comes with its 95% Wilson interval, per split seed and pooled
+over split seeds (all test predictions together; a trial can be in the test set of several seeds, so the
+pooled interval is narrower than independent trials would justify). Also per run: the pooled 4x4
+confusion matrix and per-pair accuracies (``eval.metrics.pair_accuracy``). The static-grasp kNN baseline of
+``densetact evaluate`` is fitted and scored on the same splits.
+
+Decision time. The best-val model of each split seed is also scored on windows that have seen only the
+first t seconds of the rub (the rub start from the joints, ``eval.baseline.rub_start``): the window the
+streaming detector (``detector.LayerDetector``) holds at frame ``rub_start + t * fps``, i.e. the trial's
+frame-0 window with the frames not yet seen marked as padding (the model's ``valid`` mask), or once the
+trial is longer than a window the latest full window.
 
 Every run prints a row as it finishes and the tables are rewritten after each run, so an interrupted
-benchmark keeps what it measured. Wall times are from a shared 2-core machine: compare within one table.
+benchmark keeps what it measured. ``--merge`` combines result files of benchmarks run side by side (one
+process a core) into one table. Wall times are from a shared 2-core machine: compare within one table.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
+import shlex
 import sys
 import time
 from dataclasses import dataclass, field
@@ -31,18 +54,23 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from lerobot_densetact.constants import NUM_CLASSES
 from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.data.reader import EpisodeReader
-from lerobot_densetact.data.split import load_split
-from lerobot_densetact.eval.baseline import fit_static_grasp_knn, static_grasp_features
+from lerobot_densetact.data.split import load_split, make_split
+from lerobot_densetact.eval.baseline import fit_static_grasp_knn, rub_start, static_grasp_features
+from lerobot_densetact.eval.metrics import confusion, pair_accuracy, wilson_interval
 from lerobot_densetact.eval.predict import window
 from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig
+from lerobot_densetact.policies.layer_classifier.modeling_layer_classifier import replace_state_stats
 from lerobot_densetact.policies.layer_classifier.optim import PeriodicResetAdamConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
 # The affordable window: the paper's 200 frames, every 8th (25 tokens). See docs/classifier.md.
 WINDOW = {"n_frames": 25, "frame_stride": 8}
+PAIRS = ((0, 1), (1, 2), (2, 3))
+DECISION_TIMES_S = (2.0, 4.0, 8.0, 12.0, 16.0)
 
 
 @dataclass
@@ -73,7 +101,7 @@ RUNS = {
 
 
 class Data:
-    """All episodes of a prepared dataset in memory, with labels and the split."""
+    """All episodes of a prepared dataset in memory, with labels, the dataset's split and rub starts."""
 
     def __init__(self, root: Path):
         from lerobot.datasets import LeRobotDatasetMetadata
@@ -81,6 +109,7 @@ class Data:
         self.root = root
         info = json.loads((root / "meta" / "info.json").read_text())
         self.meta = LeRobotDatasetMetadata(info.get("repo_id", f"local/{root.name}"), root=root)
+        self.fps = float(self.meta.fps)
         self.split = load_split(root)
         keys = [k for k in self.meta.features if k.startswith("observation.")]
         reader = EpisodeReader(root, keys)
@@ -95,49 +124,115 @@ class Data:
         self.episodes = {
             e: reader.episode(e) for e in tqdm(wanted, desc=f"Loading {root.name}", unit="episode")
         }
+        self.rub_starts = {e: rub_start(a["observation.state"], self.names) for e, a in self.episodes.items()}
+        self.grasp = {
+            e: static_grasp_features(a["observation.state"], self.names) for e, a in self.episodes.items()
+        }
+
+    def resplit(self, seed: int) -> dict:
+        """The per-class stratified split of these episodes with ``seed`` and the dataset's fractions."""
+        labels = {e: self.labels[e] for e in self.episodes}
+        return make_split(labels, seed=seed, fractions=self.split["fractions"])
 
     def batch(self, episodes: list[int], starts: list[int], cfg: LayerClassifierConfig) -> dict:
         chunk = [
             window(self.episodes[e], s, cfg.n_frames, cfg.frame_stride)
             for e, s in zip(episodes, starts, strict=True)
         ]
+        return self._stack(chunk, episodes)
+
+    def decision_batch(self, episodes: list[int], seconds: float, cfg: LayerClassifierConfig) -> dict:
+        """Windows as the streaming detector holds them ``seconds`` into each episode's rub."""
+        chunk = []
+        for e in episodes:
+            length = len(self.episodes[e]["observation.state"])
+            last = min(length - 1, self.rub_starts[e] + int(round(seconds * self.fps)))
+            chunk.append(decision_window(self.episodes[e], last, cfg.n_frames, cfg.frame_stride))
+        return self._stack(chunk, episodes)
+
+    def _stack(self, chunk: list[dict], episodes: list[int]) -> dict:
         out = {k: torch.cat([c[k] for c in chunk]) for k in chunk[0]}
         out["task"] = [self.tasks[e] for e in episodes]
         return out
 
 
-def accuracy(policy, pre, data: Data, episodes: list[int]) -> tuple[float, list[int]]:
+def decision_window(arrays: dict[str, np.ndarray], last: int, n_frames: int, stride: int) -> dict:
+    """The window ``LayerDetector`` classifies once frame ``last`` has arrived: while the trial is younger
+    than a window, the frame-0 window with every frame after ``last`` marked as padding (the model's
+    ``valid`` mask drops it from the CNN, attention and the mean); later the latest full window."""
+    span = (n_frames - 1) * stride + 1
+    if last + 1 >= span:
+        return window(arrays, last + 1 - span, n_frames, stride)
+    out = window(arrays, 0, n_frames, stride)
+    unseen = torch.from_numpy(stride * np.arange(n_frames) > last).unsqueeze(0)
+    for key in [k for k in out if k.endswith("_is_pad")]:
+        out[key] = out[key] | unseen
+    return out
+
+
+def predict(policy, pre, data: Data, episodes: list[int], seconds: float | None = None) -> np.ndarray:
+    """Class probabilities (N, 4): from the frame-0 window, or at ``seconds`` into the rub."""
     cfg = policy.config
     policy.eval()
-    preds = []
+    probs = []
     with torch.no_grad():
         for i in range(0, len(episodes), 8):
             eps = episodes[i : i + 8]
-            preds += policy.predict_layers(pre(data.batch(eps, [0] * len(eps), cfg))).argmax(-1).tolist()
+            batch = (
+                data.batch(eps, [0] * len(eps), cfg)
+                if seconds is None
+                else data.decision_batch(eps, seconds, cfg)
+            )
+            probs.append(policy.predict_layers(pre(batch)).cpu().numpy())
     policy.train()
-    labels = [data.labels[e] for e in episodes]
-    return float(np.mean([p == y for p, y in zip(preds, labels, strict=True)])), preds
+    return np.concatenate(probs).astype(np.float64)
 
 
-def knn_baseline(data: Data, k: int = 5) -> float:
-    """``densetact evaluate``'s static-grasp baseline on the same split."""
+def knn_baseline(data: Data, split: dict, k: int = 5) -> dict:
+    """``densetact evaluate``'s static-grasp baseline, fitted and scored on ``split``."""
+    train, test = split["train"], split["test"]
+    knn, k = fit_static_grasp_knn(
+        np.stack([data.grasp[e] for e in train]), np.asarray([data.labels[e] for e in train]), k
+    )
+    x = np.stack([data.grasp[e] for e in test])
+    probs = np.zeros((len(test), NUM_CLASSES))
+    probs[:, knn.classes_] = knn.predict_proba(x)  # vote fractions; ties matter for pair accuracy
+    return {
+        "run": "knn",
+        "k": k,
+        "test_episodes": list(test),
+        "test_labels": [data.labels[e] for e in test],
+        "test_predictions": knn.predict(x).tolist(),
+        "test_probabilities": probs.round(4).tolist(),
+    }
 
-    def features(eps):
-        return np.stack(
-            [static_grasp_features(data.episodes[e]["observation.state"], data.names) for e in eps]
-        )
 
-    train, test = data.split["train"], data.split["test"]
-    knn, _ = fit_static_grasp_knn(features(train), np.asarray([data.labels[e] for e in train]), k)
-    return float(np.mean(knn.predict(features(test)) == [data.labels[e] for e in test]))
+def adopt_split(policy, data: Data, split: dict) -> None:
+    """Make a policy built on the dataset use ``split`` instead of the dataset's ``meta/split.json``.
+
+    ``adopt_dataset`` reads the split from the dataset when the policy is built; this overrides what it
+    set, in memory: the config's train / holdout episodes (saved in a checkpoint's config, and what the
+    loss admits), ``drop_n_last_frames`` from the new training episodes' lengths, and the state stats in
+    ``data.meta.stats`` from the new training episodes only (the pre-processor is built from them next).
+    """
+    cfg = policy.config
+    cfg.train_episodes = sorted(int(e) for e in split["train"])
+    cfg.holdout_episodes = sorted(int(e) for e in split["test"])
+    policy._train_set, policy._holdout_set = set(cfg.train_episodes), set(cfg.holdout_episodes)
+    shortest = min(len(data.episodes[e]["observation.state"]) for e in cfg.train_episodes)
+    cfg.drop_n_last_frames = max(0, min(cfg.window_span, shortest) - 1)
+    replace_state_stats(data.meta, cfg.train_episodes)
 
 
-def train_one(data: Data, run: Run, seed: int, steps: int, eval_every: int) -> dict:
+def train_one(
+    data: Data, run: Run, seed: int, split: dict, steps: int, eval_every: int, decision_times: list[float]
+) -> dict:
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     cfg = LayerClassifierConfig(device="cpu", **WINDOW, **run.policy, recipe=run.recipe)
     torch.manual_seed(seed)
     policy = make_policy(cfg, ds_meta=data.meta)
+    adopt_split(policy, data, split)
     pre, _ = make_pre_post_processors(cfg, dataset_stats=data.meta.stats)
     opt_cfg = (
         PeriodicResetAdamConfig(batch_size=run.batch_size)
@@ -149,8 +244,9 @@ def train_one(data: Data, run: Run, seed: int, steps: int, eval_every: int) -> d
     n_starts = {
         e: max(1, len(data.episodes[e]["observation.state"]) - cfg.drop_n_last_frames) for e in train_eps
     }
+    val_labels = np.asarray([data.labels[e] for e in split["val"]])
     rng = np.random.default_rng(seed)
-    history, best, train_s = [], {"val_accuracy": -1.0}, 0.0
+    history, best, best_state, train_s = [], {"val_accuracy": -1.0}, None, 0.0
     policy.train()
     for step in tqdm(range(1, steps + 1), desc=f"{run.name} seed {seed}", unit="step", leave=False):
         t0 = time.perf_counter()
@@ -163,7 +259,7 @@ def train_one(data: Data, run: Run, seed: int, steps: int, eval_every: int) -> d
         optimizer.step()
         train_s += time.perf_counter() - t0
         if step % eval_every == 0 or step == steps:
-            val_acc, _ = accuracy(policy, pre, data, data.split["val"])
+            val_acc = float(np.mean(predict(policy, pre, data, split["val"]).argmax(-1) == val_labels))
             entry = {
                 "step": step,
                 "train_s": round(train_s, 1),
@@ -172,11 +268,17 @@ def train_one(data: Data, run: Run, seed: int, steps: int, eval_every: int) -> d
             }
             history.append(entry)
             if val_acc > best["val_accuracy"]:
-                test_acc, preds = accuracy(policy, pre, data, data.split["test"])
-                best = {**entry, "test_accuracy": test_acc, "test_predictions": preds}
+                best, best_state = entry, copy.deepcopy(policy.state_dict())
+    policy.load_state_dict(best_state)
+    test = list(split["test"])
+    probs = predict(policy, pre, data, test)
+    decision = {
+        f"{t:g}": predict(policy, pre, data, test, seconds=t).round(4).tolist() for t in decision_times
+    }
     return {
         "run": run.name,
         "seed": seed,
+        "split_seed": split["seed"],
         "recipe": run.recipe,
         "batch_size": run.batch_size,
         "steps": steps,
@@ -184,32 +286,141 @@ def train_one(data: Data, run: Run, seed: int, steps: int, eval_every: int) -> d
         "train_s_to_best": best["train_s"],
         "train_s": round(train_s, 1),
         "val_accuracy": best["val_accuracy"],
-        "test_accuracy": best["test_accuracy"],
-        "test_predictions": best["test_predictions"],
-        "test_labels": [data.labels[e] for e in data.split["test"]],
+        "test_accuracy": float(np.mean(probs.argmax(-1) == [data.labels[e] for e in test])),
+        "test_episodes": test,
+        "test_labels": [data.labels[e] for e in test],
+        "test_predictions": probs.argmax(-1).tolist(),
+        "test_probabilities": probs.round(4).tolist(),
+        "decision_probabilities": decision,
         "history": history,
     }
 
 
+# ---- tables ---------------------------------------------------------------------------------------------
+
+
+def _interval(correct: float, n: int) -> str:
+    if n == 0:
+        return "-"
+    lo, hi = wilson_interval(correct, n)
+    return f"{correct / n:.2f} [{lo:.2f}, {hi:.2f}] ({correct:g}/{n})"
+
+
+def pooled(rows: list[dict], key: str = "test_probabilities") -> tuple[np.ndarray, np.ndarray]:
+    """(labels, probabilities) of every row's test trials together."""
+    labels = np.concatenate([r["test_labels"] for r in rows]).astype(int)
+    probs = np.concatenate([np.asarray(r[key], dtype=np.float64) for r in rows])
+    return labels, probs
+
+
+def summary(rows: list[dict]) -> dict:
+    """Pooled accuracy, interval, confusion and pair accuracies of one run's rows (one per split seed)."""
+    labels, probs = pooled(rows)
+    preds = np.concatenate([r["test_predictions"] for r in rows]).astype(int)  # kNN: its own 4-class vote
+    correct, n = int((preds == labels).sum()), len(labels)
+    return {
+        "correct": correct,
+        "n": n,
+        "accuracy": correct / n,
+        "wilson95": wilson_interval(correct, n),
+        "confusion": confusion(labels, preds).tolist(),
+        "pairs": {f"{a}v{b}": pair_accuracy(labels, probs, (a, b)) for a, b in PAIRS},
+    }
+
+
+def decision_summary(rows: list[dict]) -> dict[str, tuple[int, int]]:
+    """Pooled (correct, n) at each decision time of one run's rows."""
+    out = {}
+    for t in rows[0].get("decision_probabilities", {}):
+        have = [r for r in rows if t in r.get("decision_probabilities", {})]
+        labels = np.concatenate([r["test_labels"] for r in have]).astype(int)
+        preds = np.concatenate([np.asarray(r["decision_probabilities"][t]).argmax(-1) for r in have])
+        out[t] = (int((preds == labels).sum()), len(labels))
+    return out
+
+
 def write_tables(results: dict, out: Path) -> str:
     lines = ["# Layer classifier on simulated trials", ""]
+    lines += [f"Written by `{c}`" for c in results.get("commands", [])] + [""]
     for name, ds in results["datasets"].items():
-        n = {k: len(ds["split"][k]) for k in ("train", "val", "test")}
+        split0 = ds["split"]
+        n = {k: len(split0[k]) for k in ("train", "val", "test")}
+        seeds = sorted({r["split_seed"] for r in ds["runs"]} | {r["split_seed"] for r in ds["knn"]})
         lines += [
-            f"## {name}: {n.get('train')} train / {n.get('val')} val / {n.get('test')} test trials",
+            f"## {name}: {n['train']} train / {n['val']} val / {n['test']} test trials per split",
             "",
-            f"Window {WINDOW['n_frames']} frames x stride {WINDOW['frame_stride']}. "
-            f"Static-grasp kNN baseline (test): **{ds['knn_test_accuracy']:.3f}**. Chance: 0.25.",
+            f"Window {WINDOW['n_frames']} frames x stride {WINDOW['frame_stride']} (the frame-0 window covers "
+            f"frames 0-{(WINDOW['n_frames'] - 1) * WINDOW['frame_stride']}; the rub starts at frame "
+            f"{ds.get('rub_start_frames', '?')} (median), so it ends "
+            f"{ds.get('rub_seen_by_first_window_s', '?')} s into the rub). Split seeds run: {seeds}. Chance: 0.25.",
             "",
-            "| run | what | recipe, batch | steps | best-val step | train s to best | val acc | test acc |",
-            "|---|---|---|---|---|---|---|---|",
+            "Test accuracy with its 95% Wilson interval (correct/trials), pooled over the split seeds' test "
+            "predictions (a trial may be in the test set of several seeds). Pair columns: the trials of those "
+            "two classes only, each counted right when the true one of the two has the higher probability "
+            "(argmax over the two classes' probabilities, the other classes ignored; a tie, possible for the "
+            "kNN's vote fractions, counts half).",
+            "",
+            "| run | what | seeds | per-seed test acc | pooled test acc [95%] | 0 vs 1 | 1 vs 2 | 2 vs 3 | mean val acc | train s (to best) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        groups: dict[str, list[dict]] = {}
+        for r in ds["runs"]:
+            groups.setdefault(r["run"], []).append(r)
+        if ds["knn"]:
+            groups["knn"] = ds["knn"]
+        for run_name, rows in groups.items():
+            s = summary(rows)
+            per_seed = ", ".join(
+                f"{r['split_seed']}: {np.mean(np.array(r['test_predictions']) == r['test_labels']):.2f}"
+                for r in rows
+            )
+            what = (
+                "static-grasp kNN (k=5, `densetact evaluate`'s baseline)"
+                if run_name == "knn"
+                else RUNS[run_name].description
+            )
+            val = "-" if run_name == "knn" else f"{np.mean([r['val_accuracy'] for r in rows]):.2f}"
+            train = (
+                "-"
+                if run_name == "knn"
+                else ", ".join(f"{r['train_s']:.0f} ({r['train_s_to_best']:.0f})" for r in rows)
+            )
+            pairs = " | ".join(_interval(*s["pairs"][f"{a}v{b}"]) for a, b in PAIRS)
+            lines.append(
+                f"| {run_name} | {what} | {len(rows)} | {per_seed} | **{_interval(s['correct'], s['n'])}** | "
+                f"{pairs} | {val} | {train} |"
+            )  # fmt: skip
+        lines += ["", "Pooled confusion matrices (rows: true layers 0-3, columns: predicted 0-3):", ""]
+        for run_name, rows in groups.items():
+            cm = summary(rows)["confusion"]
+            lines.append(f"- {run_name}: " + " / ".join(" ".join(f"{v:2d}" for v in row) for row in cm))
+        decided = {k: v for k, v in groups.items() if k != "knn" and v[0].get("decision_probabilities")}
+        if decided:
+            times = list(next(iter(decided.values()))[0]["decision_probabilities"])
+            lines += [
+                "",
+                "Decision time: pooled test accuracy [95% Wilson] of each split seed's best-val model when it has "
+                "seen only the first t seconds of the rub (the streaming detector's window at frame "
+                "rub start + t x fps: frames not yet seen are padding, or the latest full window).",
+                "",
+                "| run | " + " | ".join(f"t = {t} s" for t in times) + " | frame-0 window |",
+                "|---|" + "---|" * (len(times) + 1),
+            ]
+            for run_name, rows in decided.items():
+                d, s = decision_summary(rows), summary(rows)
+                lines.append(
+                    f"| {run_name} | " + " | ".join(_interval(*d[t]) for t in times) + f" | {_interval(s['correct'], s['n'])} |"
+                )  # fmt: skip
+        lines += [
+            "",
+            "Per split seed:",
+            "",
+            "| run | split seed | best-val step | val acc | test acc [95%] |",
+            "|---|---|---|---|---|",
         ]
         for r in ds["runs"]:
-            lines.append(
-                f"| {r['run']} (seed {r['seed']}) | {RUNS[r['run']].description} | {r['recipe']}, {r['batch_size']} | "
-                f"{r['steps']} | {r['best_step']} | {r['train_s_to_best']} | {r['val_accuracy']:.3f} | "
-                f"**{r['test_accuracy']:.3f}** |"
-            )
+            k = int(np.sum(np.array(r["test_predictions"]) == r["test_labels"]))
+            lines.append(f"| {r['run']} | {r['split_seed']} | {r['best_step']} of {r['steps']} | {r['val_accuracy']:.2f} | {_interval(k, len(r['test_labels']))} |")  # fmt: skip
         lines.append("")
     text = "\n".join(lines)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -218,34 +429,134 @@ def write_tables(results: dict, out: Path) -> str:
     return text
 
 
+def plot_decision_time(results: dict, path: Path) -> None:
+    """Accuracy against the seconds of rub seen, with 95% Wilson intervals, one line per run; the kNN
+    (which sees only the grasp before the rub) and chance as horizontal references."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name, ds in results["datasets"].items():
+        groups: dict[str, list[dict]] = {}
+        for r in ds["runs"]:
+            if r.get("decision_probabilities"):
+                groups.setdefault(r["run"], []).append(r)
+        for i, (run_name, rows) in enumerate(groups.items()):
+            d = decision_summary(rows)
+            t = np.array([float(k) for k in d]) + 0.2 * (i - (len(groups) - 1) / 2)  # runs side by side
+            acc = np.array([c / n for c, n in d.values()])
+            lo, hi = np.array([wilson_interval(c, n) for c, n in d.values()]).T
+            line = ax.errorbar(t, acc, yerr=[acc - lo, hi - acc], marker="o", capsize=3,
+                               label=f"{name} {run_name} ({len(rows)} split seeds)")  # fmt: skip
+            line[0].set_zorder(3)
+        if ds["knn"]:
+            s = summary(ds["knn"])
+            ax.axhspan(*s["wilson95"], color="grey", alpha=0.15)
+            ax.axhline(
+                s["accuracy"], color="grey", ls="--", label=f"{name} static-grasp kNN (before the rub)"
+            )
+    ax.axhline(0.25, color="k", ls=":", lw=1, label="chance")
+    ax.set(xlabel="seconds of rub seen", ylabel="4-class test accuracy (pooled, 95% Wilson)", ylim=(0, 1))
+    ax.set_xticks(sorted({float(k) for ds in results["datasets"].values() for r in ds["runs"] for k in r.get("decision_probabilities", {})}))  # fmt: skip
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def merge(paths: list[Path]) -> dict:
+    """One result dict from several files (benchmarks run side by side on the same datasets)."""
+    merged: dict = {"window": WINDOW, "commands": [], "datasets": {}}
+    for p in paths:
+        part = json.loads(p.read_text())
+        merged["commands"] += part.get("commands", [])
+        merged.setdefault("torch_threads", part.get("torch_threads"))
+        for name, ds in part["datasets"].items():
+            into = merged["datasets"].setdefault(name, {**ds, "runs": [], "knn": []})
+            into["runs"] += ds["runs"]
+            have = {r["split_seed"] for r in into["knn"]}
+            into["knn"] += [r for r in ds["knn"] if r["split_seed"] not in have]
+    return merged
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", nargs="+", required=True, help="prepared dataset roots")
+    parser.add_argument("--data", nargs="+", help="prepared dataset roots")
     parser.add_argument("--runs", default="default", help=f"comma-separated, from {list(RUNS)}")
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--paper-steps", type=int, default=None, help="steps for paper_recipe (default 4x)")
     parser.add_argument("--eval-every", type=int, default=10)
-    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--split-seeds", type=int, default=1, help="split seeds 0..K-1, one model each")
+    parser.add_argument("--first-split-seed", type=int, default=0, help="start the split seeds here")
+    parser.add_argument("--decision-times", default=",".join(f"{t:g}" for t in DECISION_TIMES_S),
+                        help="seconds of rub for the decision-time curve ('' for none)")  # fmt: skip
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: run one benchmark a core)")
+    parser.add_argument("--merge", nargs="+", type=Path, help="result .json files to combine into --out")
+    parser.add_argument("--plot", type=Path, default=None, help="decision-time plot (png)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "accuracy"))
     args = parser.parse_args()
-    runs = [RUNS[name] for name in args.runs.split(",")]
-    results = {"window": WINDOW, "torch_threads": torch.get_num_threads(), "datasets": {}}
     out = Path(args.out)
+    command = "python benchmarks/bench_accuracy.py " + shlex.join(sys.argv[1:])
+    if args.merge:
+        results = merge(args.merge)
+        results["commands"].append(command)
+        print(write_tables(results, out))
+        if args.plot:
+            plot_decision_time(results, args.plot)
+        return
+    if not args.data:
+        parser.error("--data is required (or --merge)")
+    torch.set_num_threads(args.threads)
+    runs = [RUNS[name] for name in args.runs.split(",") if name]
+    times = [float(t) for t in args.decision_times.split(",") if t]
+    seeds = range(args.first_split_seed, args.first_split_seed + args.split_seeds)
+    results = {
+        "window": WINDOW,
+        "torch_threads": torch.get_num_threads(),
+        "commands": [command],
+        "datasets": {},
+    }
     for root in map(Path, args.data):
         data = Data(root)
-        entry = {"root": str(root), "split": data.split, "knn_test_accuracy": knn_baseline(data), "runs": []}
+        splits = {seed: data.resplit(seed) for seed in seeds}
+        own = data.split.get("seed")
+        if own in splits and any(
+            sorted(splits[own][k]) != sorted(data.split[k]) for k in ("train", "val", "test")
+        ):
+            raise SystemExit(
+                f"make_split(seed={own}) differs from {root}/meta/split.json: not the same split code?"
+            )
+        starts = np.array(list(data.rub_starts.values()))
+        span = (WINDOW["n_frames"] - 1) * WINDOW["frame_stride"] + 1
+        median_length = int(np.median([len(a["observation.state"]) for a in data.episodes.values()]))
+        entry = {
+            "root": str(root),
+            "split": data.split,
+            "rub_start_frames": int(np.median(starts)),
+            "rub_seen_by_first_window_s": round((min(span - 1, median_length - 1) - float(np.median(starts))) / data.fps, 1),
+            "runs": [],
+            "knn": [{**knn_baseline(data, splits[s]), "split_seed": s} for s in seeds],
+        }  # fmt: skip
         results["datasets"][root.name] = entry
+        write_tables(results, out)
         for run in runs:
             steps = args.steps if run.recipe == "fast" else (args.paper_steps or 4 * args.steps)
-            for seed in range(args.seeds):
-                row = train_one(
-                    data, run, seed, steps, args.eval_every if run.recipe == "fast" else 4 * args.eval_every
-                )
+            every = args.eval_every if run.recipe == "fast" else 4 * args.eval_every
+            for seed in seeds:
+                t0 = time.perf_counter()
+                row = train_one(data, run, seed, splits[seed], steps, every, times)
+                row["wall_s"] = round(time.perf_counter() - t0, 1)
                 entry["runs"].append(row)
-                print(f"{root.name} {run.name} seed {seed}: val {row['val_accuracy']:.3f} test {row['test_accuracy']:.3f} "
-                      f"(best step {row['best_step']}, {row['train_s_to_best']} s of {row['train_s']} s)", flush=True)  # fmt: skip
+                print(f"{root.name} {run.name} split seed {seed}: val {row['val_accuracy']:.3f} test {row['test_accuracy']:.3f} "
+                      f"(best step {row['best_step']}, {row['train_s_to_best']} s of {row['train_s']} s; wall {row['wall_s']} s)", flush=True)  # fmt: skip
                 write_tables(results, out)
     print(write_tables(results, out))
+    if args.plot:
+        plot_decision_time(results, args.plot)
 
 
 if __name__ == "__main__":
