@@ -13,6 +13,7 @@ import pytest
 from lerobot.datasets import LeRobotDataset
 
 from lerobot_densetact.constants import FPS, STATE_FEATURES
+from lerobot_densetact.robots.densetact_gripper.driver import close_port
 
 BIN = Path(sys.executable).parent
 SMALL = [
@@ -141,7 +142,7 @@ def test_setup_motors_writes_ids_and_baud_rate_into_the_motors(tmp_path, monkeyp
     robot.setup_motors()
     assert [d.id for d in robot.sim.bus.devices] == [1, 2, 3, 4]
     assert [d.baudrate for d in robot.sim.bus.devices] == [1_000_000] * 4
-    robot.bus.port_handler.closePort()
+    close_port(robot.bus)
     robot.sim.close()
 
 

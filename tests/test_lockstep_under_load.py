@@ -22,6 +22,7 @@ from lerobot_densetact.robots.densetact_gripper import (
     DenseTactGripperConfig,
     DenseTactSimConfig,
 )
+from lerobot_densetact.robots.densetact_gripper.driver import close_port
 from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
 
 W, H = 64, 48
@@ -58,26 +59,42 @@ def hold_the_world(robot: DenseTactGripper, seconds: float) -> threading.Thread:
 
 @pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "wall_clock"])
 def test_a_reply_delayed_far_beyond_the_timeout(tmp_path, lockstep):
+    """A reply the bus thread sends late is waited for (lockstep) or retried once it has come and been
+    thrown away (wall clock); either way no late reply is read as the next transaction's. Before the flush
+    waited for the late replies, a late position reply was read as ``Hardware_Error_Status``: a motor fault
+    that never happened."""
     robot = gripper(tmp_path, lockstep)
     robot.connect()
     try:
         holder = hold_the_world(robot, 1.5)
         start = time.perf_counter()
-        if lockstep:  # no deadline: the read waits for the reply, however late
-            positions = robot._sync_read("Present_Position")
-            assert time.perf_counter() - start >= 1.4 and set(positions) == set(robot.bus.motors)
-        else:  # a real deadline: bounded retries, then an error that names the simulator
-            with pytest.raises(ConnectionError) as error:
-                robot._sync_read("Present_Position")
-            assert time.perf_counter() - start < 1.4  # 3 tries of 250 ms, not a wait for the reply
-            message = str(error.value)
-            assert "simulat" in message and "virtual bus on /dev/pts/" in message
-            assert "OpenRB-150" not in message
+        positions = robot._sync_read("Present_Position")
+        assert time.perf_counter() - start >= 1.4 and set(positions) == set(robot.bus.motors)
         holder.join()
-        if not lockstep:  # the late replies arrive after all; the SDK would take them for the next ones'
-            time.sleep(0.3)
-            robot.bus.port_handler.ser.reset_input_buffer()
-        robot.get_observation()  # and the bus still works afterwards
+        robot.get_observation()  # reads Hardware_Error_Status first: a stale reply would be a fault
+        assert robot.get_observation()["left_proximal.pos"] == pytest.approx(
+            positions["left_proximal"], abs=5
+        )
+    finally:
+        robot.disconnect()
+
+
+def test_a_motor_that_stops_answering_is_an_error_within_the_retries(tmp_path):
+    """With the wall clock a reply is due in real time: a motor gone silent costs three timeouts, then an
+    error that names the simulator's bus, not the user's wiring."""
+    robot = gripper(tmp_path, lockstep=False)
+    robot.connect()
+    try:
+        robot.sim.bus.plugged = set()
+        start = time.perf_counter()
+        with pytest.raises(ConnectionError) as error:
+            robot._sync_read("Present_Position")
+        assert time.perf_counter() - start < 2.0  # 3 tries of 250 ms and the flushes
+        message = str(error.value)
+        assert "simulat" in message and "virtual bus on /dev/pts/" in message
+        assert "OpenRB-150" not in message
+        robot.sim.bus.plugged = None
+        robot.get_observation()  # and the bus works again once the motors answer
     finally:
         robot.disconnect()
 
@@ -94,7 +111,7 @@ def test_a_lockstep_read_still_fails_when_the_bus_is_gone(tmp_path):
             robot._sync_read("Present_Position")
         assert time.perf_counter() - start < 5.0
     finally:
-        robot.bus.port_handler.closePort()
+        close_port(robot.bus)
         robot.sim.close()
 
 

@@ -6,18 +6,17 @@ import select
 import time
 from types import SimpleNamespace
 
-import dynamixel_sdk as dxl
 import pytest
 import serial
 from lerobot.motors import Motor, MotorNormMode
-from lerobot.motors.dynamixel import DynamixelMotorsBus
 
+from lerobot_densetact.robots.densetact_gripper.driver import MotorsBus, close_port
 from lerobot_densetact.sim.virtual_dynamixel import (
     PING,
     READ,
     VirtualDynamixelBus,
-    allow_for_scheduling,
     crc16,
+    fit_driver_timing,
     instruction_packet,
     status_packet,
     stuff,
@@ -67,6 +66,7 @@ def raw_exchange(bus: VirtualDynamixelBus, packet: bytes, baudrate: int = 1_000_
 
 
 def test_crc_matches_the_robotis_sdk():
+    dxl = pytest.importorskip("dynamixel_sdk", reason="LeRobot 0.7 drives Dynamixel motors with rustypot")
     sdk = dxl.PacketHandler(2.0)
     for packet in (b"\xff\xff\xfd\x00\x01\x03\x00\x01", bytes(range(60)), b"\xff" * 9):
         assert crc16(packet) == sdk.updateCRC(0, list(packet), len(packet))
@@ -97,11 +97,11 @@ def test_read_of_an_address_past_the_table_is_a_range_error(vbus):
     assert reply[8] == 4  # status error: data range
 
 
-def lerobot_bus(vbus: VirtualDynamixelBus) -> DynamixelMotorsBus:
-    bus = DynamixelMotorsBus(
+def lerobot_bus(vbus: VirtualDynamixelBus) -> MotorsBus:
+    bus = MotorsBus(
         port=vbus.port, motors={f"m{i}": Motor(i + 1, "xl330-m288", MotorNormMode.DEGREES) for i in range(4)}
     )
-    allow_for_scheduling(bus.port_handler)
+    fit_driver_timing(bus, vbus, lockstep=False)
     return bus
 
 
@@ -122,7 +122,8 @@ def test_lerobot_driver_reads_writes_and_applies_homing_offset(vbus):
         motor = vbus.devices[1].motor
         assert motor.operating_mode == 5 and motor.torque_enabled
         assert motor.goal_position == 1500 - 250  # the firmware subtracts the offset
-        with pytest.raises(RuntimeError, match="not available"):
+        # Protocol 2.0 error 7, access: the SDK (LeRobot 0.6) words it, rustypot (0.7) gives the number.
+        with pytest.raises(RuntimeError, match="not available|error status 0x07"):
             bus.write("Operating_Mode", "m1", 3)  # EEPROM with torque on
     finally:
         bus.disconnect()
@@ -134,7 +135,7 @@ def test_unplugged_motor_is_reported_by_id(vbus):
     bus = lerobot_bus(vbus)
     with pytest.raises(RuntimeError, match=r"Missing motor IDs:\n  - 3 "):
         bus.connect()
-    bus.port_handler.closePort()
+    close_port(bus)
 
 
 def test_server_survives_garbage_on_the_line(vbus):

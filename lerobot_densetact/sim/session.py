@@ -21,12 +21,7 @@ import numpy as np
 from lerobot_densetact.constants import TACTILE_LEFT, TACTILE_RIGHT
 from lerobot_densetact.recording import current_record_loop_call
 
-from .virtual_dynamixel import (
-    VirtualDynamixelBus,
-    allow_for_scheduling,
-    leave_realtime_scheduling,
-    wait_for_the_bus,
-)
+from .virtual_dynamixel import VirtualDynamixelBus, fit_driver_timing, leave_realtime_scheduling
 from .world import World
 
 # The baud-rate register value that `lerobot-setup-motors` leaves on the motors (1 Mbps, LeRobot's default).
@@ -97,17 +92,17 @@ class SimSession:
         """The handle a recorder drives the clock and the trials with (``robot.sim``)."""
         return self
 
-    def attach_driver(self, port_handler) -> None:
-        """Fit the timing of a ROBOTIS SDK ``PortHandler`` opened on :attr:`port` to this session's clock.
+    def attach_driver(self, driver) -> None:
+        """Fit the timing of LeRobot's bus driver on :attr:`port` to this session's clock.
 
         Following the wall clock, a reply is due in real time, as on hardware: each gets
         ``REPLY_TIMEOUT_MS`` (a bus thread on a busy CPU is slower than an FTDI chip). In lockstep, simulated
-        time waits for the recorder, so a reply is never late: the driver waits for it as long as the bus
-        serves, and a loaded machine makes recording slower, not fail (see ``wait_for_the_bus``).
+        time waits for the recorder, so a reply is never late, and a loaded machine should make recording
+        slower, not fail. LeRobot 0.6's driver (ROBOTIS' SDK, ``driver.port_handler``) then waits for a
+        reply as long as the bus serves (see ``wait_for_the_bus``). 0.7's (rustypot) takes one timeout, set
+        before the port opens and with no hook into its wait: it gets ``LOCKSTEP_REPLY_TIMEOUT_MS``.
         """
-        allow_for_scheduling(port_handler)
-        if self.lockstep:
-            wait_for_the_bus(port_handler, self.bus)
+        fit_driver_timing(driver, self.bus, lockstep=self.lockstep)
 
     def now(self) -> float:
         """Seconds on the session's clock."""
@@ -173,6 +168,9 @@ class SimSession:
                 self.material, self.layers, trial_seed(self.seed, self.material, self.layers, episode)
             )
         leave_realtime_scheduling()
+
+    def settle_bus(self) -> None:
+        self.bus.drop_unread_replies()
 
     def describe_bus(self) -> str:
         return self.bus.describe()

@@ -1,7 +1,7 @@
 """A Dynamixel Protocol 2.0 bus made of simulated XL330-M288 motors, served on a pseudo-terminal.
 
-The point is that the robot's real driver stack (LeRobot's ``DynamixelMotorsBus``, ROBOTIS' SDK and
-pyserial) runs unchanged against the simulator: it opens ``/dev/pts/N`` like any USB serial adapter and
+The point is that the robot's real driver stack runs unchanged against the simulator (LeRobot 0.6's
+``DynamixelMotorsBus`` over ROBOTIS' SDK and pyserial, or 0.7's ``SerialMotorsBus`` over rustypot): it opens ``/dev/pts/N`` like any USB serial adapter and
 exchanges real instruction and status packets, byte stuffing and CRCs included. The motors' state lives in
 :class:`~lerobot_densetact.sim.world.SimMotor` objects of the simulated world; this module only maps
 control-table addresses onto them.
@@ -13,9 +13,11 @@ rejects writes to EEPROM while its torque is on.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import logging
 import os
 import select
+import struct
 import termios
 import threading
 import time
@@ -93,6 +95,11 @@ TABLE_SIZE = 147
 
 # Registers whose value is the simulated motor's, not the table's. Positions go through the homing offset
 # and drive mode exactly as the firmware applies them: Present = sign * actual + offset.
+# Linux's struct termios2 (flags, line discipline, control characters, input and output speed) and the
+# ioctl that reads it (_IOR('T', 0x2A, struct termios2) on x86 and the generic ABI, arm64 included).
+_TERMIOS2 = struct.Struct("=4IB19s2I")
+_TCGETS2 = (2 << 30) | (_TERMIOS2.size << 16) | (ord("T") << 8) | 0x2A
+
 _MOTOR_FIELDS = {
     "Operating_Mode": "operating_mode",
     "Torque_Enable": "torque_enabled",
@@ -112,8 +119,27 @@ REPLY_TIMEOUT_MS = 250.0
 # In lockstep, once the bus has answered everything it was sent, how long the driver still waits for the
 # kernel to hand the reply over (the pty's worker thread) before it concludes that no motor answers.
 DELIVERY_GRACE_S = 1.0
+# rustypot (LeRobot 0.7's driver) takes one reply timeout, with no hook into its wait. In lockstep it gets the
+# grace above instead of the SDK's wait while the bus serves: far above the scheduling delays seen under load
+# (tens of ms), and as long as a silent bus takes to become an error on 0.6.
+LOCKSTEP_REPLY_TIMEOUT_MS = 1000 * DELIVERY_GRACE_S
 # A lockstep wait longer than this is logged (and goes on): a live bus that stays silent that long is a bug.
 SLOW_REPLY_WARNING_S = 30.0
+
+
+def fit_driver_timing(driver: Any, bus: VirtualDynamixelBus, lockstep: bool) -> None:
+    """Give LeRobot's bus ``driver`` on ``bus`` the reply deadlines of the session's clock.
+
+    LeRobot 0.6's driver is ROBOTIS' SDK (``driver.port_handler``): it gets :func:`allow_for_scheduling`,
+    and in lockstep :func:`wait_for_the_bus`. 0.7's (rustypot) takes one timeout, read when the port opens.
+    """
+    port_handler = getattr(driver, "port_handler", None)
+    if port_handler is None:
+        driver.default_timeout = int(LOCKSTEP_REPLY_TIMEOUT_MS if lockstep else REPLY_TIMEOUT_MS)
+        return
+    allow_for_scheduling(port_handler)
+    if lockstep:
+        wait_for_the_bus(port_handler, bus)
 
 
 def allow_for_scheduling(port_handler: Any) -> None:
@@ -417,12 +443,20 @@ class VirtualDynamixelBus:
             return time.perf_counter() - self._done_at
 
     def _host_baudrate(self) -> int:
-        """The baud rate the driver configured on its side of the line (pyserial sets it with termios)."""
+        """The baud rate the driver configured on its side of the line.
+
+        pyserial (LeRobot 0.6's driver) sets a standard rate with termios; rustypot (0.7's) sets any rate
+        through Linux's ``termios2`` (``BOTHER`` and the rate itself), which plain termios cannot read.
+        """
         speed = termios.tcgetattr(self._slave)[4]
         for name in dir(termios):
             if name.startswith("B") and name[1:].isdigit() and getattr(termios, name) == speed:
                 return int(name[1:])
-        return 0
+        try:
+            raw = fcntl.ioctl(self._slave, _TCGETS2, bytes(_TERMIOS2.size))
+        except OSError:
+            return 0
+        return _TERMIOS2.unpack(raw)[-1]  # c_ospeed
 
     def _serve(self) -> None:
         buffer = b""
@@ -467,6 +501,19 @@ class VirtualDynamixelBus:
                         f"Waited {time.perf_counter() - start:.0f} s for the virtual bus to drain (lockstep: no "
                         f"deadline); {self.describe()}"
                     )
+
+    def drop_unread_replies(self) -> None:
+        """Answer what the driver has sent, then throw away the replies it has not read.
+
+        After a transaction timed out, its late reply would be taken for the next transaction's: neither
+        ROBOTIS' SDK nor rustypot checks that a status packet answers the request just sent, so a late
+        position reply read as ``Hardware_Error_Status`` shows up as a motor fault that never happened. A
+        dead bus has nothing to answer; the driver's next try says so.
+        """
+        with contextlib.suppress(TimeoutError):
+            self.drain()
+        with contextlib.suppress(OSError):
+            termios.tcflush(self._slave, termios.TCIFLUSH)
 
     def _consume(self, buffer: bytes) -> bytes:
         """Answer every complete packet in ``buffer``; return what is left (an incomplete packet)."""

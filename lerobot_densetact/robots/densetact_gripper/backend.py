@@ -36,8 +36,8 @@ class GripperBackend(Protocol):
         """Where ``sensor``'s pictures (and, for the calibrated one, its wrench) come from; None: the camera
         opens its own device."""
 
-    def attach_driver(self, port_handler: Any) -> None:
-        """Fit the ROBOTIS SDK's reply deadlines to this backend's clock."""
+    def attach_driver(self, driver: Any) -> None:
+        """Fit the bus driver's reply deadlines to this backend's clock, before it opens the port."""
 
     def before_observation(self) -> None:
         """Called at the start of every observation, in the recording thread."""
@@ -46,6 +46,9 @@ class GripperBackend(Protocol):
         """Cable only motor ``motor_index`` (bus order) to the board, as `lerobot-setup-motors` asks a person
         to; None: all of them."""
 
+    def settle_bus(self) -> None:
+        """After a failed bus transaction: return once no reply to it can still be on its way."""
+
     def describe_bus(self) -> str:
         """What the backend saw on the bus, for an error when motors do not answer ('' if it sees nothing)."""
 
@@ -53,6 +56,11 @@ class GripperBackend(Protocol):
         """What to check after a bus transaction failed for good."""
 
     def close(self) -> None: ...
+
+
+# How long a reply can still come after its transaction timed out: an XL330 answers within a millisecond
+# (Return_Delay_Time 0), and a USB serial adapter holds received bytes for up to its 16 ms latency timer.
+LATE_REPLY_S = 0.05
 
 
 class HardwareBackend:
@@ -70,7 +78,7 @@ class HardwareBackend:
     def frame_source(self, sensor: str, fps: float) -> None:
         return None
 
-    def attach_driver(self, port_handler: Any) -> None:
+    def attach_driver(self, driver: Any) -> None:
         pass
 
     def before_observation(self) -> None:
@@ -78,6 +86,9 @@ class HardwareBackend:
 
     def plug_only(self, motor_index: int | None) -> None:
         pass  # the person at the gripper moves the cable
+
+    def settle_bus(self) -> None:
+        time.sleep(LATE_REPLY_S)
 
     def describe_bus(self) -> str:
         return ""

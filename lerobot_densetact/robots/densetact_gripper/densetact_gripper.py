@@ -11,7 +11,6 @@ The same code drives the real gripper and the simulator: what differs between th
 
 import logging
 import math
-import time
 from collections.abc import Callable
 from functools import cached_property
 from typing import TypeVar
@@ -19,7 +18,6 @@ from typing import TypeVar
 from lerobot.cameras import make_cameras_from_configs
 from lerobot.lerobot_types import RobotAction, RobotObservation
 from lerobot.motors import Motor, MotorCalibration, MotorNormMode
-from lerobot.motors.dynamixel import DynamixelMotorsBus, OperatingMode
 from lerobot.robots.robot import Robot
 from lerobot.robots.utils import ensure_safe_goal_position
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
@@ -40,6 +38,7 @@ from lerobot_densetact.protocol import ForceStop, StepSampler
 
 from .backend import make_backend
 from .config_densetact_gripper import SIM_PORT, DenseTactGripperConfig
+from .driver import CURRENT_BASED_POSITION, MotorsBus, close_port, drop_late_replies
 
 logger = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -84,12 +83,12 @@ class DenseTactGripper(Robot):
         # The simulator's clock and trials, for the scripts that drive them (`densetact simulate`); None on
         # hardware.
         self.sim = self.backend.sim
-        self.bus = DynamixelMotorsBus(
+        self.bus = MotorsBus(
             port=self.backend.port,
             motors={joint: Motor(MOTOR_IDS[joint], "xl330-m288", MotorNormMode.DEGREES) for joint in JOINTS},
             calibration=self.calibration,
         )
-        self.backend.attach_driver(self.bus.port_handler)
+        self.backend.attach_driver(self.bus)
         # The fingertips are cameras too, so that LeRobot's tools (image writer threads, video encoding)
         # treat them as such.
         self.cameras = {
@@ -159,7 +158,7 @@ class DenseTactGripper(Robot):
             try:
                 self.bus.connect()
             except RuntimeError:  # a ping lost to noise looks like a missing motor: look once more
-                self.bus.port_handler.closePort()
+                close_port(self.bus)
                 self.bus.connect()
         except ConnectionError as e:
             from serial.tools import list_ports
@@ -225,7 +224,7 @@ class DenseTactGripper(Robot):
     def configure(self) -> None:
         settings = {
             "Return_Delay_Time": 0,  # answer at once instead of after 500 us
-            "Operating_Mode": OperatingMode.CURRENT_POSITION.value,
+            "Operating_Mode": CURRENT_BASED_POSITION,
             "Current_Limit": self.config.current_limit_ma,
             "Position_P_Gain": self.config.position_p_gain,
             "Position_I_Gain": self.config.position_i_gain,
@@ -283,9 +282,11 @@ class DenseTactGripper(Robot):
     def _with_retries(self, what: str, transaction: Callable[[], T]) -> T:
         """A bus transaction that survives a lost or late status packet.
 
-        After a timeout the late reply may still arrive and would be taken for the next one's (the SDK
-        matches replies by ID only; a shorter one makes it fail with IndexError), so the input is flushed
-        before each retry.
+        After a timeout the late reply may still arrive and would be taken for the next transaction's
+        (neither driver checks that a reply answers the request just sent: a late position read as
+        ``Hardware_Error_Status`` is a motor fault that never happened, and a shorter packet makes the SDK
+        fail with IndexError). So before each retry the backend waits until no reply can still come, and the
+        input is flushed.
         """
         for attempt in range(BUS_RETRIES + 1):
             try:
@@ -295,8 +296,8 @@ class DenseTactGripper(Robot):
                     raise ConnectionError(
                         f"{what} from the gripper failed {attempt + 1} times ({e}). {self.backend.bus_advice()}"
                     ) from e
-                time.sleep(0.01)
-                self.bus.port_handler.ser.reset_input_buffer()
+                self.backend.settle_bus()
+                drop_late_replies(self.bus)
         raise AssertionError("unreachable")
 
     def _check_motor_faults(self) -> None:
@@ -360,7 +361,7 @@ class DenseTactGripper(Robot):
                 self.bus.disconnect(self.config.disable_torque_on_disconnect)
             except RuntimeError as e:  # a motor with a latched fault refuses the torque-off write
                 logger.warning(f"Could not turn the torque off cleanly ({e}); closing the port anyway.")
-                self.bus.port_handler.closePort()
+                close_port(self.bus)
             for cam in self.cameras.values():
                 cam.disconnect()
         finally:
