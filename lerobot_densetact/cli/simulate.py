@@ -4,15 +4,30 @@ Each trial runs through the same gripper (its Dynamixel driver on the virtual bu
 simulated frames) and the same rub teleoperator that `lerobot-record` would use, but in lockstep: simulated
 time advances exactly one frame per recorded frame, so recording is faster than real time and the same
 seed gives the same dataset. The result is an ordinary LeRobotDataset, like `lerobot-record`'s.
+
+Nothing finished is lost to an interrupt. Each trial is recorded as a one-episode dataset of its own in a
+hidden folder beside the root, `.<root>.parts/`, under a `.tmp` name that becomes the trial's name only once
+LeRobot has finalised it (LeRobot writes a dataset's episode index and its data file's footer only then, so
+a dataset killed before that does not load). The finished trials are merged into the root when the run
+ends, fails or is stopped with Ctrl-C; after a SIGKILL they stay in the parts folder, and `--resume=true`
+merges them and records the trials that are missing, with the seeds an uninterrupted run would have used.
 """
 
+import contextlib
+import ctypes
+import dataclasses
 import json
 import logging
 import math
 import multiprocessing
 import os
+import re
 import shutil
-from collections.abc import Callable
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from queue import Empty
@@ -41,6 +56,15 @@ from lerobot_densetact.teleoperators.rubbing import DenseTactRub, DenseTactRubCo
 
 logger = logging.getLogger(__name__)
 RECORDING_CRF = 10
+# In the root's meta/: the settings of the run and the trial of each episode, in episode order, so that
+# `--resume=true` knows which trials a root holds (a task string names the class, not the trial).
+MANIFEST = "densetact_simulate.json"
+# In the parts folder: the settings of the run that writes it, checked by `--resume=true`.
+RUN_FILE = "run.json"
+EXIT_INTERRUPTED = 130  # what a shell reports for a command stopped by Ctrl-C
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_TRIAL_DIR = re.compile(r"trial_L(\d+)_E(\d+)$")
+Trial = tuple[int, int]  # (layers, episode): with the run's seed and material, all that makes a trial
 
 
 @dataclass
@@ -76,8 +100,17 @@ class SimulateConfig:
     # machine halves the time). The trials are the same whatever the number.
     num_workers: int | None = None
     teleop: DenseTactRubConfig = field(default_factory=DenseTactRubConfig)
+    # Continue a partial run at --dataset.root (one stopped by Ctrl-C, or the parts a killed one left): keep
+    # what it finished and record only the trials it lacks, the ones an uninterrupted run would have
+    # recorded. The settings that shape a trial must be the partial run's; more --episodes_per_class or
+    # --layers extend it.
+    resume: bool = False
 
     def __post_init__(self) -> None:
+        if self.resume and self.dataset.overwrite:
+            raise DenseTactError(
+                "--resume=true keeps the dataset and --dataset.overwrite=true replaces it: give one of them."
+            )
         if self.material not in MATERIALS:
             raise DenseTactError(
                 f"Unknown --material={self.material!r}; the simulator has {sorted(MATERIALS)}."
@@ -97,36 +130,241 @@ class SimulateConfig:
 
 def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     root = Path(cfg.dataset.root) if cfg.dataset.root is not None else HF_LEROBOT_HOME / cfg.dataset.repo_id
-    make_room(
-        root, cfg.dataset.overwrite, overwrite_flag="--dataset.overwrite=true", root_flag="--dataset.root"
-    )
+    parts = _parts_dir(root)
+    _finish_interrupted_merge(root)
+    run = run_settings(cfg)
+    if cfg.resume:
+        done = _resumable_trials(root, parts, run)
+    else:
+        _make_room_for_a_new_run(cfg, root)
+        done = set()
+    all_trials = [(k, e) for k in cfg.layers for e in range(cfg.episodes_per_class)]
+    trials = [t for t in all_trials if t not in done]
     os.environ.setdefault(
         "SVT_LOG", "1"
     )  # the AV1 encoder's banner, twice per episode, buries the progress bar
-    trials = [(k, e) for k in cfg.layers for e in range(cfg.episodes_per_class)]
-    frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
-    workers = max(1, min(cfg.num_workers or os.cpu_count() or 1, len(trials)))
-    with tqdm(total=len(trials) * frames_per_trial, desc="simulating trials", unit="frame") as bar:
-        if workers == 1:
-            record_trials(cfg, trials, cfg.dataset.repo_id, root, bar.update)
-        else:
-            _record_in_parallel(cfg, trials, root, workers, bar)
+    interrupted = False
+    if trials:
+        parts.mkdir(parents=True, exist_ok=True)
+        (parts / RUN_FILE).write_text(json.dumps(run, indent=2))
+        frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
+        workers = max(1, min(cfg.num_workers or os.cpu_count() or 1, len(trials)))
+        try:
+            with tqdm(total=len(trials) * frames_per_trial, desc="simulating trials", unit="frame") as bar:
+                if workers == 1:
+                    record_trials(cfg, trials, parts, bar.update)
+                else:
+                    _record_in_parallel(cfg, trials, parts, workers, bar)
+        except KeyboardInterrupt:
+            interrupted = True
+        except BaseException:
+            _merge(
+                cfg.dataset.repo_id, root, all_trials, run
+            )  # keep what was finished, then say why it stopped
+            raise
+    try:
+        held = _merge(cfg.dataset.repo_id, root, all_trials, run)
+    except KeyboardInterrupt:
+        print(
+            f"\nInterrupted while merging: the finished trials stay in {parts}. Run the same command with "
+            f"--resume=true to merge them and record the rest.",
+            file=sys.stderr,
+        )
+        raise
+    if interrupted:
+        missing = len([t for t in all_trials if t not in held])
+        print(
+            f"\nInterrupted: {root} keeps the {len(held)} finished trial(s) ({missing} of the "
+            f"{len(all_trials)} asked for are not recorded; the ones under way were dropped). To record them, "
+            f"run the same command with --resume=true.",
+            file=sys.stderr,
+        )
+        raise KeyboardInterrupt
     dataset = LeRobotDataset(cfg.dataset.repo_id, root=root, video_backend=VIDEO_BACKEND)
     if cfg.dataset.push_to_hub:
         dataset.push_to_hub(tags=cfg.dataset.tags, private=cfg.dataset.private)
-    print(f"Recorded {dataset.num_episodes} simulated trials ({dataset.num_frames} frames) in {dataset.root}")
+    print(
+        f"Recorded {len(trials)} simulated trials; {dataset.root} holds {dataset.num_episodes} "
+        f"({dataset.num_frames} frames)"
+    )
     return dataset
+
+
+def run_settings(cfg: SimulateConfig) -> dict:
+    """Everything besides a trial's (layers, episode) that shapes its recording, keyed by its flag: a resumed
+    run must match the run it continues, or its episodes would not be those trials."""
+    teleop = {k: v for k, v in dataclasses.asdict(cfg.teleop).items() if k not in ("id", "calibration_dir")}
+    settings = {
+        "material": cfg.material,
+        "seed": cfg.seed,
+        "width": cfg.width,
+        "height": cfg.height,
+        "fps": cfg.fps,
+        "grasp_force_threshold": cfg.grasp_force_threshold,
+        "teleop": teleop,
+        "dataset": {"video": cfg.dataset.video, "rgb_encoder": dataclasses.asdict(cfg.dataset.rgb_encoder)},
+    }
+    return json.loads(json.dumps(settings, default=str))
+
+
+def _flat(settings: dict, prefix: str = "--") -> dict:
+    out = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _check_same_run(recorded: dict, now: dict, where: Path) -> None:
+    then, now = _flat(recorded), _flat(now)
+    differ = [
+        f"{k} was {then.get(k)!r}, now {now.get(k)!r}"
+        for k in sorted(then | now)
+        if then.get(k) != now.get(k)
+    ]
+    if differ:
+        raise DenseTactError(
+            f"--resume=true continues a run with the settings it was recorded with ({where}), and these "
+            f"differ: {'; '.join(differ)}. Give the same settings, or record into another --dataset.root."
+        )
+
+
+def _parts_dir(root: Path) -> Path:
+    return root.with_name(f".{root.name}.parts")
+
+
+def _trial_name(trial: Trial) -> str:
+    return f"trial_L{trial[0]}_E{trial[1]:04d}"
+
+
+def _finished_trials(parts: Path) -> dict[Trial, Path]:
+    """The trials whose one-episode dataset is finalised (a folder with the trial's name, not ``.tmp``)."""
+    out = {}
+    if parts.is_dir():
+        for path in parts.iterdir():
+            match = _TRIAL_DIR.match(path.name)
+            if match and (path / "meta" / "info.json").is_file():
+                out[(int(match[1]), int(match[2]))] = path
+    return out
+
+
+def read_manifest(root: Path) -> dict | None:
+    """The run settings and the trial of each episode of a root ``densetact simulate`` wrote, or None."""
+    path = Path(root) / "meta" / MANIFEST
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _manifest_trials(manifest: dict | None) -> list[Trial]:
+    return [(t["layers"], t["episode"]) for t in manifest["trials"]] if manifest else []
+
+
+def _make_room_for_a_new_run(cfg: SimulateConfig, root: Path) -> None:
+    """Refuse to start over a partial run without being told what to do with it: its finished trials are
+    kept with --resume=true or deleted with --dataset.overwrite=true, never deleted silently."""
+    stranded = sorted(root.parent.glob(f".{root.name}.part*"))  # `.parts`, and older versions' `.partN`
+    manifest = read_manifest(root) if root.is_dir() else None
+    if not cfg.dataset.overwrite:
+        if stranded:
+            raise DenseTactError(
+                f"{stranded[0]} holds {len(_finished_trials(_parts_dir(root)))} finished trial(s) of an "
+                f"interrupted `densetact simulate` into {root}. Pass --resume=true to keep them and record "
+                f"the rest, or --dataset.overwrite=true to delete them and start again."
+            )
+        if manifest is not None:
+            raise DenseTactError(
+                f"{root} already holds {len(manifest['trials'])} simulated trial(s). Pass --resume=true to "
+                f"record the trials it lacks, --dataset.overwrite=true to replace it, or choose another "
+                f"--dataset.root."
+            )
+    make_room(
+        root, cfg.dataset.overwrite, overwrite_flag="--dataset.overwrite=true", root_flag="--dataset.root"
+    )
+    for path in stranded:
+        shutil.rmtree(path)
+
+
+def _resumable_trials(root: Path, parts: Path, run: dict) -> set[Trial]:
+    """The trials a partial run finished, in its root and its parts folder; an error where they are not
+    this run's."""
+    done: set[Trial] = set()
+    if root.exists():
+        manifest = read_manifest(root)
+        if manifest is None:
+            raise DenseTactError(
+                f"{root} has no meta/{MANIFEST}, so it was not written by this version of `densetact "
+                f"simulate` and which trials it holds is unknown: --resume=true cannot continue it. Choose "
+                f"another --dataset.root, or pass --dataset.overwrite=true instead to replace it."
+            )
+        _check_same_run(manifest["run"], run, root / "meta" / MANIFEST)
+        done |= set(_manifest_trials(manifest))
+    if (parts / RUN_FILE).is_file():
+        _check_same_run(json.loads((parts / RUN_FILE).read_text()), run, parts / RUN_FILE)
+        done |= set(_finished_trials(parts))
+    return done
+
+
+def _finish_interrupted_merge(root: Path) -> None:
+    """Undo what an interrupt in the middle of :func:`_merge` left: the trials it was merging are still in
+    the parts folder, so the old root is put back and the half-built copy deleted."""
+    replaced, merging = root.with_name(f".{root.name}.replaced"), root.with_name(f".{root.name}.merging")
+    if replaced.exists():
+        if root.exists():
+            shutil.rmtree(replaced)
+        else:
+            replaced.rename(root)
+    shutil.rmtree(merging, ignore_errors=True)
+
+
+def _merge(repo_id: str, root: Path, order: list[Trial], run: dict) -> list[Trial]:
+    """Add the finished trials of the parts folder to the root, after the episodes it holds, in the order of
+    ``order``; return the trials the root holds.
+
+    An interrupt at any point loses nothing and merges nothing twice: the merged dataset is built beside the
+    root and put in its place by renames, its manifest names every trial it holds, and the parts are deleted
+    only after (a part whose trial the root already lists is not merged again)."""
+    parts = _parts_dir(root)
+    manifest = read_manifest(root) if root.exists() else None
+    if root.exists() and manifest is None:
+        raise RuntimeError(f"{root} has no meta/{MANIFEST}; not merging the trials of {parts} into it.")
+    held = _manifest_trials(manifest)
+    finished = _finished_trials(parts)
+    rank = {trial: i for i, trial in enumerate(order)}
+    new = sorted((t for t in finished if t not in held), key=lambda t: (rank.get(t, len(rank)), t))
+    if new:
+        sources = [(repo_id, root)] if manifest else []
+        sources += [(f"{repo_id}_{_trial_name(t)}", finished[t]) for t in new]
+        merging = root.with_name(f".{root.name}.merging")
+        shutil.rmtree(merging, ignore_errors=True)
+        aggregate_datasets([r for r, _ in sources], repo_id, roots=[p for _, p in sources], aggr_root=merging)
+        held = held + new
+        (merging / "meta" / MANIFEST).write_text(
+            json.dumps({"run": run, "trials": [{"layers": k, "episode": e} for k, e in held]}, indent=1)
+        )
+        if root.exists():
+            replaced = root.with_name(f".{root.name}.replaced")
+            root.rename(replaced)
+            merging.rename(root)
+            shutil.rmtree(replaced)
+        else:
+            merging.rename(root)
+    shutil.rmtree(parts, ignore_errors=True)  # what is left: merged trials, and the `.tmp` of unfinished ones
+    return held
 
 
 def record_trials(
     cfg: SimulateConfig,
-    trials: list[tuple[int, int]],
-    repo_id: str,
-    root: Path,
+    trials: list[Trial],
+    parts: Path,
     progress: Callable[[int], object],
     parallel_encoding: bool = True,
 ) -> None:
-    """Record ``trials`` ((layers, episode) pairs) into a new dataset at ``root``, one episode each.
+    """Record each of ``trials`` ((layers, episode) pairs) as a one-episode dataset ``parts/<trial name>``.
+
+    A trial is recorded into ``<trial name>.tmp`` and renamed once LeRobot has finalised it, so a folder
+    with a trial's name is a whole dataset whatever stops the process next (a motor fault, Ctrl-C, SIGKILL),
+    and a ``.tmp`` folder is a trial that did not finish.
 
     ``parallel_encoding`` is LeRobot's: encode the two tactile videos of an episode in two processes. A
     worker of a parallel run turns it off: its processes would start as it was started, by spawning, and
@@ -150,113 +388,157 @@ def record_trials(
         hw_to_dataset_features(robot.action_features, ACTION, cfg.dataset.video),
         hw_to_dataset_features(robot.observation_features, OBS_STR, cfg.dataset.video),
     )
-    dataset = LeRobotDataset.create(
-        repo_id,
-        cfg.fps,
-        root=root,
-        robot_type=robot.name,
-        features=features,
-        use_videos=cfg.dataset.video,
-        image_writer_threads=cfg.dataset.image_writer_threads,
-        rgb_encoder=cfg.dataset.rgb_encoder,
-        video_backend=VIDEO_BACKEND,
-    )
     frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
     robot.connect()
     teleop.connect()
     try:
         for layers, episode in trials:
-            task = format_task(cfg.material, layers)
-            robot.sim.new_trial(cfg.material, layers, trial_seed(cfg.seed, cfg.material, layers, episode))
-            teleop.start_trial()
-            for _ in range(frames_per_trial):
-                observation = robot.get_observation()
-                action = teleop.get_action()
-                robot.send_action(action)
-                dataset.add_frame(
-                    {
-                        **build_dataset_frame(dataset.features, observation, prefix=OBS_STR),
-                        **build_dataset_frame(dataset.features, action, prefix=ACTION),
-                        "task": task,
-                    }
-                )
-                robot.sim.advance(1.0 / cfg.fps)
-                progress(1)
-            dataset.save_episode(parallel_encoding=parallel_encoding)
+            name = _trial_name((layers, episode))
+            tmp = parts / f"{name}.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            dataset = LeRobotDataset.create(
+                f"{cfg.dataset.repo_id}_{name}",
+                cfg.fps,
+                root=tmp,
+                robot_type=robot.name,
+                features=features,
+                use_videos=cfg.dataset.video,
+                image_writer_threads=cfg.dataset.image_writer_threads,
+                rgb_encoder=cfg.dataset.rgb_encoder,
+                video_backend=VIDEO_BACKEND,
+            )
+            try:
+                task = format_task(cfg.material, layers)
+                robot.sim.new_trial(cfg.material, layers, trial_seed(cfg.seed, cfg.material, layers, episode))
+                teleop.start_trial()
+                for _ in range(frames_per_trial):
+                    observation = robot.get_observation()
+                    action = teleop.get_action()
+                    robot.send_action(action)
+                    dataset.add_frame(
+                        {
+                            **build_dataset_frame(dataset.features, observation, prefix=OBS_STR),
+                            **build_dataset_frame(dataset.features, action, prefix=ACTION),
+                            "task": task,
+                        }
+                    )
+                    robot.sim.advance(1.0 / cfg.fps)
+                    progress(1)
+                dataset.save_episode(parallel_encoding=parallel_encoding)
+            finally:
+                dataset.finalize()
+            tmp.rename(parts / name)
     finally:
-        dataset.finalize()
         if robot.is_connected:
             robot.disconnect()
         teleop.disconnect()
 
 
-def _worker(cfg: SimulateConfig, trials, repo_id: str, root: Path, queue, index: int) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this worker die with the process that started it, even one killed by SIGKILL, which runs no
+    cleanup: an orphaned worker would go on simulating for minutes into a folder nobody merges.
+
+    On Linux the kernel does it, ``prctl(PR_SET_PDEATHSIG, SIGKILL)``: at once, whatever the worker is busy
+    with (a C extension holding the GIL, a blocked write), and no thread to keep. (The signal comes when the
+    parent's *thread* that started the worker ends; `simulate` joins its workers before it returns.) Where
+    prctl is not there (macOS, Windows), a daemon thread checks the parent's pid once a second. Killing a
+    worker at any moment loses only its unfinished trial, a ``.tmp`` folder."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0:
+                if os.getppid() != parent_pid:  # the parent died before prctl took effect
+                    os._exit(1)
+                return
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="densetact-parent-watch", daemon=True).start()
+
+
+def _worker(
+    cfg: SimulateConfig, trials: list[Trial], parts: Path, queue, index: int, parent_pid: int
+) -> None:
+    _die_with_parent(parent_pid)
+    signal.signal(
+        signal.SIGINT, signal.SIG_IGN
+    )  # a terminal's Ctrl-C reaches every worker: the parent decides
     try:
-        record_trials(cfg, trials, repo_id, root, queue.put, parallel_encoding=False)
+        record_trials(cfg, trials, parts, queue.put, parallel_encoding=False)
         queue.put(("done", index))
-    except BaseException as e:  # the parent re-raises it once the saved episodes are merged
+    except BaseException as e:  # the parent re-raises it once the finished trials are merged
         queue.put(("error", index, f"{type(e).__name__}: {e}"))
 
 
-def _saved_episodes(root: Path) -> int:
-    """Episodes a worker saved, read from its metadata only (opening the dataset would ask the Hub for
-    whatever an interrupted worker did not write)."""
-    info = root / "meta" / "info.json"
-    return json.loads(info.read_text()).get("total_episodes", 0) if info.exists() else 0
+@contextlib.contextmanager
+def _started_ignoring_sigint() -> Iterator[None]:
+    """Start processes with SIGINT ignored: a spawned Python keeps an ignored SIGINT ignored, so a Ctrl-C
+    during a worker's seconds of imports stops only the parent, which then stops the workers."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
-def _record_in_parallel(cfg: SimulateConfig, trials, root: Path, workers: int, bar: tqdm) -> None:
-    """One simulated gripper per process, each on its share of the trials, merged into one dataset.
+def _record_in_parallel(
+    cfg: SimulateConfig, trials: list[Trial], parts: Path, workers: int, bar: tqdm
+) -> None:
+    """One simulated gripper per process, each on its share of the trials, all into the parts folder.
 
     Each trial's seed depends on the trial alone, so the episodes are the same whatever the number of
-    workers; only their order in the dataset follows it (worker by worker)."""
+    workers, and the merge puts them in the order of the trials. However this ends (the workers done, one
+    failed, Ctrl-C), no worker outlives it."""
     ctx = multiprocessing.get_context("spawn")
     queue = ctx.Queue()
-    parts = [
-        (f"{cfg.dataset.repo_id}_part{i}", root.with_name(f".{root.name}.part{i}")) for i in range(workers)
-    ]
-    for _, part in parts:
-        shutil.rmtree(part, ignore_errors=True)
     procs = [
-        ctx.Process(target=_worker, args=(cfg, trials[i::workers], repo_id, part, queue, i))
-        for i, (repo_id, part) in enumerate(parts)
+        ctx.Process(target=_worker, args=(cfg, trials[i::workers], parts, queue, i, os.getpid()))
+        for i in range(workers)
     ]
-    for proc in procs:
-        proc.start()
+    with _started_ignoring_sigint():
+        for proc in procs:
+            proc.start()
     errors, running, exited = [], set(range(workers)), set()
-    while running:
-        try:
-            message = queue.get(timeout=1.0)
-        except Empty:
-            # A worker's last message is in the queue before it exits; one that is still running a full
-            # silent second after its exit was seen died without a word (killed, crashed): its share ends.
-            for i in running & exited:
-                running.discard(i)
-                errors.append(f"worker {i} exited with code {procs[i].exitcode} without a report")
-            exited = {i for i in running if procs[i].exitcode is not None}
-            continue
-        if isinstance(message, tuple) and message[0] in ("done", "error"):
-            running.discard(message[1])
-            if message[0] == "error":
-                errors.append(message[2])
-        else:
-            bar.update(message)
-    for proc in procs:
-        proc.join()
-    saved = [(r, p) for r, p in parts if _saved_episodes(p)]
+    finished = False
     try:
-        if saved:
-            aggregate_datasets(
-                [r for r, _ in saved], cfg.dataset.repo_id, roots=[p for _, p in saved], aggr_root=root
-            )
+        while running:
+            try:
+                message = queue.get(timeout=1.0)
+            except Empty:
+                # A worker's last message is in the queue before it exits; one that is still running a full
+                # silent second after its exit was seen died without a word (killed, crashed): its share ends.
+                for i in running & exited:
+                    running.discard(i)
+                    errors.append(f"worker {i} exited with code {procs[i].exitcode} without a report")
+                exited = {i for i in running if procs[i].exitcode is not None}
+                continue
+            if isinstance(message, tuple) and message[0] in ("done", "error"):
+                running.discard(message[1])
+                if message[0] == "error":
+                    errors.append(message[2])
+            else:
+                bar.update(message)
+        finished = True
     finally:
-        for _, part in parts:
-            shutil.rmtree(part, ignore_errors=True)
+        for proc in procs:
+            if not finished and proc.is_alive():
+                proc.kill()  # Ctrl-C, or an error here: what a worker has under way is dropped either way
+        for proc in procs:
+            proc.join()
     if errors:
         raise RuntimeError(
-            f"Simulating failed ({'; '.join(errors)}). The episodes saved before are in {root}."
+            f"Simulating failed ({'; '.join(errors)}). The trials finished before are kept in the dataset."
         )
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_command("simulate", SimulateConfig, simulate, argv, log_level=logging.WARNING)
+    try:
+        return run_command("simulate", SimulateConfig, simulate, argv, log_level=logging.WARNING)
+    except KeyboardInterrupt:  # `simulate` has said what it kept and how to go on; a traceback would bury it
+        return EXIT_INTERRUPTED
