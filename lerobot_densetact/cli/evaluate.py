@@ -53,11 +53,11 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     ``results.json`` into the output folder; returns the results."""
     import numpy as np
     from lerobot.datasets import LeRobotDatasetMetadata
-    from lerobot.utils.constants import OBS_STATE
+    from lerobot.utils.constants import HF_LEROBOT_HOME, OBS_STATE
     from tqdm import tqdm
 
     from lerobot_densetact.constants import NUM_CLASSES
-    from lerobot_densetact.data.checks import dataset_fingerprint
+    from lerobot_densetact.data.checks import dataset_fingerprint, require_finalised
     from lerobot_densetact.data.labels import parse_task
     from lerobot_densetact.data.reader import EpisodeReader
     from lerobot_densetact.data.split import load_split
@@ -74,6 +74,10 @@ def evaluate(cfg: EvaluateConfig) -> dict:
         raise DenseTactError("Give the prepared dataset with --dataset.repo_id=... (and --dataset.root=...).")
     if cfg.windows not in WINDOWS:
         raise DenseTactError(f"--windows must be one of {WINDOWS}, got {cfg.windows!r}.")
+    # Before LeRobot reads it: it would take an unfinalised dataset for one to download from the Hub.
+    require_finalised(
+        cfg.dataset.root if cfg.dataset.root is not None else HF_LEROBOT_HOME / cfg.dataset.repo_id
+    )
     policy, pre = load_policy(cfg.policy.path, device=cfg.device)
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=cfg.dataset.root)
     policy.check_dataset(meta)

@@ -40,7 +40,57 @@ def resolve_root(repo_id: str, root: str | Path | None) -> Path:
             f"{path} is not a LeRobot dataset (no meta/info.json). Pass --dataset.root=<folder of the "
             f"recorded dataset>, the folder that holds meta/info.json."
         )
+    require_finalised(path)
     return path
+
+
+def _has_parquet_footer(path: Path) -> bool:
+    import pyarrow.parquet as pq
+
+    try:
+        pq.read_metadata(path)  # the footer alone: cheap whatever the file's size
+    except Exception:  # pyarrow's ArrowInvalid, or an OSError on a file cut short
+        return False
+    return True
+
+
+def require_finalised(root: str | Path) -> None:
+    """An error when the dataset at ``root`` was never finalised, read from its files alone.
+
+    LeRobot (0.6) writes a dataset's episode index (``meta/episodes/``) and the footer of its open data file
+    only when the recording ends. A ``lerobot-record`` killed (SIGKILL, a crash, the power) before then
+    leaves ``meta/info.json`` counting the saved episodes, their videos, and a data file without a footer;
+    LeRobot then takes the missing index for a dataset to download and fails with a network error
+    (``httpx.ConnectError``, ``OfflineModeIsEnabled``) that says nothing of the cause. A folder without
+    ``meta/info.json`` is not checked: that is not a local dataset at all."""
+    import json
+
+    root = Path(root).expanduser()
+    info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
+        return
+    try:
+        saved = int(json.loads(info_path.read_text()).get("total_episodes") or 0)
+    except (ValueError, AttributeError):
+        raise DenseTactError(f"{info_path} is not readable JSON; the dataset at {root} is damaged.") from None
+    index = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
+    unreadable = [
+        p for p in [*sorted((root / "data").glob("*/*.parquet")), *index] if not _has_parquet_footer(p)
+    ]
+    if (saved and not index) or unreadable:
+        what = (
+            f"{', '.join(str(p.relative_to(root)) for p in unreadable[:3])} has no parquet footer"
+            if unreadable
+            else "meta/episodes/ is missing"
+        )
+        kept = "; its videos/ still hold the saved episodes' frames" if (root / "videos").is_dir() else ""
+        raise DenseTactError(
+            f"The dataset at {root} was not finalised (the recording was killed): {what}, and meta/info.json "
+            f"counts {saved} saved episode(s). LeRobot writes a dataset's episode index and its data file's "
+            f"footer only when the recording ends (Ctrl-C or the last episode), so these episodes cannot be "
+            f"read, neither by this plugin nor by lerobot-record --resume=true. Record them again with a new "
+            f"--dataset.root (this folder is left as it is{kept})."
+        )
 
 
 def check_tactile_features(features: dict, root: Path) -> None:
