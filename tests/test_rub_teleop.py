@@ -87,6 +87,28 @@ def test_actions_are_degrees_of_the_four_joints():
     assert action["left_proximal.pos"] == pytest.approx(math.degrees(-0.9))
 
 
+def test_lerobot_record_loop_still_has_what_the_episode_detection_reads():
+    """`lerobot_densetact.recording` reads these locals of LeRobot's loop (and the dataset's episode count)
+    to find episode starts: checked on the installed release, so that one that renames them fails here,
+    by name, instead of recording every episode as one trial."""
+    import inspect
+
+    import lerobot
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.scripts import lerobot_record
+
+    # LeRobot wraps it (safe_stop_image_writer, without functools.wraps): the loop is in the closure.
+    loop = lerobot_record.record_loop
+    cells = [c.cell_contents for c in loop.__closure__ or ()]
+    loop = next((f for f in cells if getattr(f, "__name__", "") == "record_loop"), loop)
+    missing = {"start_episode_t", "dataset", "single_task"} - set(loop.__code__.co_varnames)
+    assert not missing, f"LeRobot {lerobot.__version__}'s record_loop has no {missing}"
+    assert isinstance(inspect.getattr_static(LeRobotDataset, "num_episodes"), property)
+    # An episode is a call with the dataset, a reset period one without.
+    source = inspect.getsource(lerobot_record.record)
+    assert source.count("record_loop(") >= 2 and "dataset=dataset" in source
+
+
 def test_every_recording_loop_restarts_the_trial_and_resets_hold_it_open():
     clock = FakeClock()
     teleop = DenseTactRub(DenseTactRubConfig())
