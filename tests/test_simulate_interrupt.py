@@ -18,8 +18,8 @@ from lerobot_densetact.cli.simulate import read_manifest, simulate
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
 
-# 6 trials of 3 s: when a worker has finished its first, both have two more to go.
-LAYERS, PER_CLASS, SEED = (0, 1), 3, 3
+# 4 trials of 3 s, 2 a worker: when one worker has finished its first, it has one more to go.
+LAYERS, PER_CLASS, SEED = (0, 1), 2, 3
 TRIAL = DenseTactRubConfig(idle_s=0.2, close_steps=20, rub_period_s=1.5, rub_periods=1, release_s=0.3)
 
 

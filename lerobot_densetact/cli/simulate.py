@@ -129,6 +129,8 @@ class SimulateConfig:
 
 
 def simulate(cfg: SimulateConfig) -> LeRobotDataset:
+    """Record the trials of ``cfg`` (or, with ``cfg.resume``, those the root and its parts lack) and merge
+    them into the root; a Ctrl-C or an error merges what was finished before it is raised again."""
     root = Path(cfg.dataset.root) if cfg.dataset.root is not None else HF_LEROBOT_HOME / cfg.dataset.repo_id
     parts = _parts_dir(root)
     _finish_interrupted_merge(root)
@@ -158,9 +160,8 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
         except KeyboardInterrupt:
             interrupted = True
         except BaseException:
-            _merge(
-                cfg.dataset.repo_id, root, all_trials, run
-            )  # keep what was finished, then say why it stopped
+            # Keep what was finished, then say why it stopped.
+            _merge(cfg.dataset.repo_id, root, all_trials, run)
             raise
     try:
         held = _merge(cfg.dataset.repo_id, root, all_trials, run)
@@ -173,10 +174,10 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
         raise
     if interrupted:
         missing = len([t for t in all_trials if t not in held])
+        kept = f"{root} keeps the {len(held)} finished trial(s)" if held else "No trial had finished"
         print(
-            f"\nInterrupted: {root} keeps the {len(held)} finished trial(s) ({missing} of the "
-            f"{len(all_trials)} asked for are not recorded; the ones under way were dropped). To record them, "
-            f"run the same command with --resume=true.",
+            f"\nInterrupted: {kept} ({missing} of the {len(all_trials)} asked for are not recorded; the ones "
+            f"under way were dropped). To record them, run the same command with --resume=true.",
             file=sys.stderr,
         )
         raise KeyboardInterrupt
