@@ -141,6 +141,8 @@ def layer_act(layer_dataset) -> Path:
     """A tiny ACT after 4 lerobot-train steps on the tactile images, the joints and the layer feature."""
     import sys
 
+    from lerobot_densetact.cli.demo import tracking_off_flag
+
     out = layer_dataset.parent / "act"
     out.mkdir()
     cmd = [
@@ -164,7 +166,7 @@ def layer_act(layer_dataset) -> Path:
         "--batch_size=2",
         "--num_workers=0",
         "--log_freq=2",
-        "--wandb.enable=false",
+        tracking_off_flag(),
     ]
     _run(cmd, out)
     return out / "run" / "checkpoints" / "last" / "pretrained_model"

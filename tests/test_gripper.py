@@ -18,6 +18,8 @@ from lerobot_densetact.robots.densetact_gripper import (
 from lerobot_densetact.sim import simulate_trial
 from lerobot_densetact.teleoperators.rubbing import DenseTactRub, DenseTactRubConfig
 
+pytestmark = pytest.mark.lerobot_api
+
 W, H = 64, 48
 
 

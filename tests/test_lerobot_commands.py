@@ -15,6 +15,8 @@ from lerobot.datasets import LeRobotDataset
 from lerobot_densetact.constants import FPS, STATE_FEATURES
 from lerobot_densetact.robots.densetact_gripper.driver import close_port
 
+pytestmark = pytest.mark.lerobot_api
+
 BIN = Path(sys.executable).parent
 SMALL = [
     f"--robot.tactile_{side}.{key}={value}"

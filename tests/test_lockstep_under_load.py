@@ -57,6 +57,7 @@ def hold_the_world(robot: DenseTactGripper, seconds: float) -> threading.Thread:
     return thread
 
 
+@pytest.mark.lerobot_api
 @pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "wall_clock"])
 def test_a_reply_delayed_far_beyond_the_timeout(tmp_path, lockstep):
     """A reply the bus thread sends late is waited for (lockstep) or retried once it has come and been
@@ -79,6 +80,7 @@ def test_a_reply_delayed_far_beyond_the_timeout(tmp_path, lockstep):
         robot.disconnect()
 
 
+@pytest.mark.lerobot_api
 def test_a_motor_that_stops_answering_is_an_error_within_the_retries(tmp_path):
     """With the wall clock a reply is due in real time: a motor gone silent costs three timeouts, then an
     error that names the simulator's bus, not the user's wiring."""
@@ -99,6 +101,7 @@ def test_a_motor_that_stops_answering_is_an_error_within_the_retries(tmp_path):
         robot.disconnect()
 
 
+@pytest.mark.lerobot_api
 def test_a_lockstep_read_still_fails_when_the_bus_is_gone(tmp_path):
     """Waiting without a deadline is for a bus that is alive: a dead one is an error, at once."""
     robot = gripper(tmp_path, lockstep=True)

@@ -196,6 +196,7 @@ def test_image_keys_match_the_contract():
     }
 
 
+@pytest.mark.lerobot_api
 def test_data_files_are_zstd_and_the_fast_reader_returns_the_same_windows(prepared):
     import pyarrow.parquet as pq
     import torch
@@ -223,6 +224,7 @@ def test_data_files_are_zstd_and_the_fast_reader_returns_the_same_windows(prepar
     assert b[FLOW_FEATURES["tactile_left"]].shape == (5, *FLOW_SHAPE)
 
 
+@pytest.mark.lerobot_api
 def test_install_fast_reader_applies_to_datasets_opened_later(prepared, monkeypatch):
     from lerobot.datasets.dataset_reader import DatasetReader
 
@@ -238,6 +240,7 @@ def test_install_fast_reader_applies_to_datasets_opened_later(prepared, monkeypa
     assert video_ds[3][IMAGE_KEYS["tactile_left"]].shape == (3, 96, 128)
 
 
+@pytest.mark.lerobot_api
 def test_fast_reader_works_in_spawned_dataloader_workers(prepared):
     """lerobot-train's DataLoader workers are spawned: they unpickle the dataset without the plugin."""
     import torch

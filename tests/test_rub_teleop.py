@@ -87,6 +87,7 @@ def test_actions_are_degrees_of_the_four_joints():
     assert action["left_proximal.pos"] == pytest.approx(math.degrees(-0.9))
 
 
+@pytest.mark.lerobot_api
 def test_lerobot_record_loop_still_has_what_the_episode_detection_reads():
     """`lerobot_densetact.recording` reads these locals of LeRobot's loop (and the dataset's episode count)
     to find episode starts: checked on the installed release, so that one that renames them fails here,

@@ -14,6 +14,7 @@ from lerobot_densetact.policies.layer_classifier.model_card import make_model_ca
 from lerobot_densetact.policies.layer_classifier.modeling_layer_classifier import labels_from_tasks
 
 
+@pytest.mark.lerobot_api
 def test_lerobot_train_saves_a_checkpoint_that_loads_and_predicts(small_dataset, small_checkpoint):
     from lerobot.datasets import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_pre_post_processors
@@ -48,6 +49,7 @@ def test_lerobot_train_saves_a_checkpoint_that_loads_and_predicts(small_dataset,
     assert "Not evaluated yet" in card
 
 
+@pytest.mark.lerobot_api
 def test_push_to_hub_flags_parse_and_card_is_generated(small_dataset, tmp_path):
     """--policy.push_to_hub/--policy.repo_id behave as in lerobot-train (no push here: no network)."""
     cmd = lerobot_train_command(small_dataset, tmp_path / "o", "--steps=0", "--policy.push_to_hub=true")

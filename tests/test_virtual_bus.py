@@ -23,6 +23,8 @@ from lerobot_densetact.sim.virtual_dynamixel import (
     unstuff,
 )
 
+pytestmark = pytest.mark.lerobot_api
+
 
 def motor_state(position: int) -> SimpleNamespace:
     """The plain state a simulated XL330 exposes (what `sim.world.SimMotor` holds)."""

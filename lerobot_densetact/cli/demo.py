@@ -17,7 +17,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from lerobot_densetact.cli.command import run_command
@@ -77,6 +77,18 @@ class DemoConfig:
         for name in ("steps", "batch_size", "n_frames", "frame_stride", "width", "height", "sim_workers"):
             if getattr(self, name) < 1:
                 raise DenseTactError(f"--{name} must be at least 1, got {getattr(self, name)}.")
+
+
+def tracking_off_flag() -> str:
+    """The ``lerobot-train`` flag that keeps a run off experiment tracking, on the installed LeRobot.
+
+    0.6 logs to Weights & Biases only when asked (``--wandb.enable``). 0.7 logs to Trackio unless told not
+    to, and needs ``lerobot[training]`` for it, which a plugin install does not bring.
+    """
+    from lerobot.configs.train import TrainPipelineConfig
+
+    tracker = "trackio" if "trackio" in {f.name for f in fields(TrainPipelineConfig)} else "wandb"
+    return f"--{tracker}.enable=false"
 
 
 def _say(step: str, command: list[str] | None = None) -> None:
@@ -168,7 +180,7 @@ def demo(cfg: DemoConfig) -> dict:
         f"--num_workers={cfg.num_workers}",
         f"--save_freq={cfg.steps}",
         f"--log_freq={max(1, cfg.steps // 20)}",
-        "--wandb.enable=false",
+        tracking_off_flag(),
         f"--output_dir={train_dir}",
     ]
     start = time.perf_counter()
