@@ -123,7 +123,7 @@ def gone(pid: int) -> bool:
 
 
 @pytest.mark.slow
-def test_ctrl_c_merges_the_finished_trials_and_resume_records_the_rest(tmp_path, uninterrupted):
+def test_ctrl_c_merges_what_both_workers_finished_and_says_how_to_go_on(tmp_path):
     root = tmp_path / "sim"
     proc = start_and_wait_for_a_finished_trial(root)
     os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole foreground group
@@ -133,11 +133,33 @@ def test_ctrl_c_merges_the_finished_trials_and_resume_records_the_rest(tmp_path,
     kept = LeRobotDataset("local/sim", root=root).num_episodes
     assert 1 <= kept < len(LAYERS) * PER_CLASS
     assert f"keeps the {kept} finished trial(s)" in err and "--resume=true" in err
+    assert len(read_manifest(root)["trials"]) == kept
     assert not root.with_name(".sim.parts").exists()
-
     with pytest.raises(DenseTactError, match=r"--resume=true .*--dataset.overwrite=true"):
         simulate(config(root))  # a plain rerun would replace it: refused
-    simulate(config(root, resume=True))  # one worker now: the trials are the trials whatever the workers
+
+
+def test_a_run_resumes_from_the_root_a_ctrl_c_left(tmp_path, monkeypatch, uninterrupted):
+    """The Ctrl-C path in this process (one worker), then --resume=true on the merged root."""
+    from lerobot_densetact.robots.densetact_gripper import DenseTactGripper
+
+    frames = int(np.ceil(TRIAL.trial_s * 10))
+    calls = {"n": 0}
+    original = DenseTactGripper.get_observation
+
+    def get_observation(self):
+        calls["n"] += 1
+        if calls["n"] == 2 * frames + 5:  # 0.5 s into the third trial
+            raise KeyboardInterrupt
+        return original(self)
+
+    root = tmp_path / "sim"
+    monkeypatch.setattr(DenseTactGripper, "get_observation", get_observation)
+    with pytest.raises(KeyboardInterrupt):
+        simulate(config(root))
+    monkeypatch.undo()
+    assert read_manifest(root)["trials"] == [{"layers": 0, "episode": 0}, {"layers": 0, "episode": 1}]
+    simulate(config(root, resume=True))
     assert_same_trials(root, uninterrupted)
 
 
