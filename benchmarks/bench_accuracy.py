@@ -57,7 +57,7 @@ from tqdm import tqdm
 from lerobot_densetact.constants import NUM_CLASSES
 from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.data.reader import EpisodeReader
-from lerobot_densetact.data.split import load_split, make_split
+from lerobot_densetact.data.split import DEFAULT_SPLIT_SEED, SPLIT_PATH, load_split, make_split
 from lerobot_densetact.eval.baseline import fit_static_grasp_knn, rub_start, static_grasp_features
 from lerobot_densetact.eval.metrics import confusion, pair_accuracy, wilson_interval
 from lerobot_densetact.eval.predict import window
@@ -103,22 +103,30 @@ RUNS = {
 class Data:
     """All episodes of a prepared dataset in memory, with labels, the dataset's split and rub starts."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, state_only: bool = False):
         from lerobot.datasets import LeRobotDatasetMetadata
 
         self.root = root
         info = json.loads((root / "meta" / "info.json").read_text())
         self.meta = LeRobotDatasetMetadata(info.get("repo_id", f"local/{root.name}"), root=root)
         self.fps = float(self.meta.fps)
-        self.split = load_split(root)
-        keys = [k for k in self.meta.features if k.startswith("observation.")]
-        reader = EpisodeReader(root, keys)
         tasks = {
             int(i): t
             for i, t in zip(self.meta.episodes["episode_index"], self.meta.episodes["tasks"], strict=True)
         }
         self.tasks = {i: t[0] if isinstance(t, list) else t for i, t in tasks.items()}
         self.labels = {i: parse_task(t).layers for i, t in self.tasks.items()}
+        if state_only and not (root / SPLIT_PATH).is_file():
+            # A recorded (not yet prepared) dataset: the split `densetact prepare` will write by default.
+            self.split = make_split(self.labels, seed=DEFAULT_SPLIT_SEED)
+        else:
+            self.split = load_split(root)
+        keys = (
+            ["observation.state"]
+            if state_only
+            else [k for k in self.meta.features if k.startswith("observation.")]
+        )
+        reader = EpisodeReader(root, keys)
         self.names = list(self.meta.features["observation.state"]["names"])
         wanted = sorted(int(e) for part in ("train", "val", "test") for e in self.split[part])
         self.episodes = {
@@ -495,6 +503,8 @@ def main() -> None:
     parser.add_argument("--decision-times", default=",".join(f"{t:g}" for t in DECISION_TIMES_S),
                         help="seconds of rub for the decision-time curve ('' for none)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: run one benchmark a core)")
+    parser.add_argument("--knn-only", action="store_true",
+                        help="only the static-grasp kNN, from observation.state (works on a recorded dataset)")  # fmt: skip
     parser.add_argument("--merge", nargs="+", type=Path, help="result .json files to combine into --out")
     parser.add_argument("--plot", type=Path, default=None, help="decision-time plot (png)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "accuracy"))
@@ -521,7 +531,7 @@ def main() -> None:
         "datasets": {},
     }
     for root in map(Path, args.data):
-        data = Data(root)
+        data = Data(root, state_only=args.knn_only)
         splits = {seed: data.resplit(seed) for seed in seeds}
         own = data.split.get("seed")
         if own in splits and any(
@@ -543,7 +553,7 @@ def main() -> None:
         }  # fmt: skip
         results["datasets"][root.name] = entry
         write_tables(results, out)
-        for run in runs:
+        for run in [] if args.knn_only else runs:
             steps = args.steps if run.recipe == "fast" else (args.paper_steps or 4 * args.steps)
             every = args.eval_every if run.recipe == "fast" else 4 * args.eval_every
             for seed in seeds:
