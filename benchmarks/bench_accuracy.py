@@ -100,6 +100,12 @@ RUNS = {
 }  # fmt: skip
 
 
+def needs_flow(run: Run) -> bool:
+    """Whether ``run``'s model reads optical flow (and so needs a prepared dataset)."""
+    inputs = run.policy.get("inputs", LayerClassifierConfig().inputs)
+    return any(i.startswith("flow") for i in inputs)
+
+
 class Data:
     """All episodes of a prepared dataset in memory, with labels, the dataset's split and rub starts."""
 
@@ -503,8 +509,9 @@ def main() -> None:
     parser.add_argument("--decision-times", default=",".join(f"{t:g}" for t in DECISION_TIMES_S),
                         help="seconds of rub for the decision-time curve ('' for none)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: run one benchmark a core)")
-    parser.add_argument("--knn-only", action="store_true",
-                        help="only the static-grasp kNN, from observation.state (works on a recorded dataset)")  # fmt: skip
+    parser.add_argument("--state-only", action="store_true",
+                        help="read only observation.state (works on a recorded dataset): kNN and runs without flow")  # fmt: skip
+    parser.add_argument("--knn-only", action="store_true", help="--state-only with no runs: the kNN alone")
     parser.add_argument("--merge", nargs="+", type=Path, help="result .json files to combine into --out")
     parser.add_argument("--plot", type=Path, default=None, help="decision-time plot (png)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "accuracy"))
@@ -522,6 +529,8 @@ def main() -> None:
         parser.error("--data is required (or --merge)")
     torch.set_num_threads(args.threads)
     runs = [RUNS[name] for name in args.runs.split(",") if name]
+    if args.state_only and any(needs_flow(r) for r in runs):
+        parser.error("--state-only reads no flow: only runs whose inputs are wrench and joints (no_flow)")
     times = [float(t) for t in args.decision_times.split(",") if t]
     seeds = range(args.first_split_seed, args.first_split_seed + args.split_seeds)
     results = {
@@ -531,7 +540,7 @@ def main() -> None:
         "datasets": {},
     }
     for root in map(Path, args.data):
-        data = Data(root, state_only=args.knn_only)
+        data = Data(root, state_only=args.state_only or args.knn_only)
         splits = {seed: data.resplit(seed) for seed in seeds}
         own = data.split.get("seed")
         if own in splits and any(
