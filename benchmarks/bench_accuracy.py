@@ -34,6 +34,10 @@ streaming detector (``detector.LayerDetector``) holds at frame ``rub_start + t *
 frame-0 window with the frames not yet seen marked as padding (the model's ``valid`` mask), or once the
 trial is longer than a window the latest full window.
 
+``--state-only`` reads only ``observation.state``, so the kNN (``--knn-only``) and models without flow
+(``no_flow``) can run on a recorded dataset before ``densetact prepare`` has made its flow; the split is then
+the one prepare will write (``make_split`` with its default seed and fractions).
+
 Every run prints a row as it finishes and the tables are rewritten after each run, so an interrupted
 benchmark keeps what it measured. ``--merge`` combines result files of benchmarks run side by side (one
 process a core) into one table. Wall times are from a shared 2-core machine: compare within one table.
