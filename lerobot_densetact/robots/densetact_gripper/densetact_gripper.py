@@ -359,7 +359,9 @@ class DenseTactGripper(Robot):
         try:
             try:
                 self.bus.disconnect(self.config.disable_torque_on_disconnect)
-            except RuntimeError as e:  # a motor with a latched fault refuses the torque-off write
+            # A motor with a latched fault refuses the torque-off write (0.6 raises RuntimeError, 0.7
+            # ConnectionError), as does a bus that no longer answers.
+            except (RuntimeError, ConnectionError) as e:
                 logger.warning(f"Could not turn the torque off cleanly ({e}); closing the port anyway.")
                 close_port(self.bus)
             for cam in self.cameras.values():
