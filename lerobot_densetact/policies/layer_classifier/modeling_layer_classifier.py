@@ -434,8 +434,9 @@ class LayerClassifierPolicy(PreTrainedPolicy):
         raise NotImplementedError("The layer classifier predicts layers, not actions: use predict_layers().")
 
     # ---- model card ---------------------------------------------------------------------------------
-    def _save_pretrained(self, save_directory: Path, state_dict=None) -> None:
-        super()._save_pretrained(save_directory, state_dict=state_dict)
+    def _save_pretrained(self, save_directory: Path, *args, **kwargs) -> None:
+        # Forwarded as given: LeRobot 0.6 passes an optional gathered state_dict, 0.7 gathers it itself.
+        super()._save_pretrained(save_directory, *args, **kwargs)
         from .model_card import write_model_card
 
         write_model_card(self.config, Path(save_directory))
