@@ -1,7 +1,8 @@
 """A Dynamixel Protocol 2.0 bus made of simulated XL330-M288 motors, served on a pseudo-terminal.
 
 The point is that the robot's real driver stack runs unchanged against the simulator (LeRobot 0.6's
-``DynamixelMotorsBus`` over ROBOTIS' SDK and pyserial, or 0.7's ``SerialMotorsBus`` over rustypot): it opens ``/dev/pts/N`` like any USB serial adapter and
+``DynamixelMotorsBus`` over ROBOTIS' SDK and pyserial, or 0.7's ``SerialMotorsBus`` over rustypot): it
+opens ``/dev/pts/N`` like any USB serial adapter and
 exchanges real instruction and status packets, byte stuffing and CRCs included. The motors' state lives in
 :class:`~lerobot_densetact.sim.world.SimMotor` objects of the simulated world; this module only maps
 control-table addresses onto them.
