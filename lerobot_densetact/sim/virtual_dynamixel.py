@@ -2,10 +2,9 @@
 
 The point is that the robot's real driver stack runs unchanged against the simulator (LeRobot 0.6's
 ``DynamixelMotorsBus`` over ROBOTIS' SDK and pyserial, or 0.7's ``SerialMotorsBus`` over rustypot): it
-opens ``/dev/pts/N`` like any USB serial adapter and
-exchanges real instruction and status packets, byte stuffing and CRCs included. The motors' state lives in
-:class:`~lerobot_densetact.sim.world.SimMotor` objects of the simulated world; this module only maps
-control-table addresses onto them.
+opens ``/dev/pts/N`` like any USB serial adapter and exchanges real instruction and status packets, byte
+stuffing and CRCs included. The motors' state lives in :class:`~lerobot_densetact.sim.world.SimMotor` objects
+of the simulated world; this module only maps control-table addresses onto them.
 
 Like a real bus, a motor answers only at its own baud rate, silently ignores packets with a bad CRC, and
 rejects writes to EEPROM while its torque is on.
