@@ -45,5 +45,5 @@ def drop_late_replies(bus: Any) -> None:
     if port_handler is not None:
         port_handler.ser.reset_input_buffer()
     elif bus.is_connected:
-        bus.disconnect(disable_torque=False)
+        close_port(bus)
         bus.connect(handshake=False)
