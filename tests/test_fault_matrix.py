@@ -3,7 +3,7 @@
 
 ``lerobot-record``'s own ``main`` runs in this process (sys.argv set as a user types it), so that the test
 can look at the simulated motors afterwards: whether the fingers opened and the torque went off. Episode 0
-is recorded whole; the fault strikes 1 s into episode 1, during the closing.
+is recorded whole; the fault strikes 1.8 s into episode 1, with the stack grasped.
 """
 
 import math
@@ -26,14 +26,18 @@ SMALL = [
     for side in ("left", "right")
     for key, value in (("width", 64), ("height", 48), ("fps", 10))
 ]
-# Closing at once and fast, so the fingers are well away from the open pose when the fault strikes.
+# Closing at once and fast (0.2 s to 1.2 s into the trial), so the fingers hold the stack, well away from the
+# open pose, when the fault strikes at FAULT_AT_S. The simulated world follows the wall clock and the
+# teleoperator's schedule starts at its first tick, which a loaded machine delays: striking during the
+# closing (1 s, as before) could meet fingers that had barely left the open pose.
 TRIAL = [
     "--teleop.type=densetact_rub",
     "--teleop.idle_s=0.2",
     "--teleop.close_steps=20",
     "--teleop.rub_periods=1",
 ]
-EPISODE_S = 2.5
+EPISODE_S = 3.5  # the fault at FAULT_AT_S, and a frozen camera is named 1 s later
+FAULT_AT_S = 1.8
 # What the user must be told, per fault: the part, and the fix.
 SAYS = {
     "silent_motor": ("left_distal (ID 2) stopped answering", "cable to that motor"),
@@ -93,7 +97,11 @@ def test_a_fatal_fault_opens_the_gripper_keeps_the_saved_episodes_and_resume_goe
     tmp_path, monkeypatch, fault
 ):
     robots = []
-    stage = [f"--robot.sim.fault={fault}", "--robot.sim.fault_episode=1", "--robot.sim.fault_at_s=1.0"]
+    stage = [
+        f"--robot.sim.fault={fault}",
+        "--robot.sim.fault_episode=1",
+        f"--robot.sim.fault_at_s={FAULT_AT_S}",
+    ]
     with pytest.raises(Exception) as raised:
         record(tmp_path, monkeypatch, robots, "--dataset.num_episodes=3", *stage)
     part, fix = SAYS[fault]
@@ -103,7 +111,7 @@ def test_a_fatal_fault_opens_the_gripper_keeps_the_saved_episodes_and_resume_goe
     (robot,) = robots
     assert robot.sim.struck == fault
 
-    # The gripper was closing when it struck; afterwards every motor the bus still reaches is open and limp.
+    # The gripper held the stack when it struck; afterwards every motor the bus still reaches is open and limp.
     open_deg = dict(zip(JOINTS, (math.degrees(a) for a in OPEN_POSE_RAD), strict=True))
     assert abs(robot._last_goal["left_proximal"] - open_deg["left_proximal"]) > 5.0
     unreachable = {"port_lost": set(JOINTS), "silent_motor": {"left_distal"}}.get(fault, set())
