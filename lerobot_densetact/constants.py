@@ -17,8 +17,19 @@ WRENCH_FEATURES: tuple[str, ...] = tuple(f"{TACTILE_LEFT}.{axis}" for axis in WR
 
 POSITION_FEATURES: tuple[str, ...] = tuple(f"{joint}.pos" for joint in JOINTS)
 CURRENT_FEATURES: tuple[str, ...] = tuple(f"{joint}.current" for joint in JOINTS)
-# The order in which the robot reports its float observations, hence the names of ``observation.state``.
+# The state the classifier may read (joints, currents, wrench), in the order the robot reports it first; the
+# paper's data (data/paper_npz.py) has exactly these. A recording by the gripper has FRAME_INTERVAL_FEATURES
+# after them (RECORDED_STATE_FEATURES): they describe the cameras, not the grasp, so they stay out of this
+# tuple, and every reader finds its entries of ``observation.state`` by name, never by its length.
 STATE_FEATURES: tuple[str, ...] = POSITION_FEATURES + CURRENT_FEATURES + WRENCH_FEATURES
+# Each sensor's time (s) since its previous frame, on the camera's own clock (the driver's buffer timestamp
+# on V4L2, the simulated time in simulation): the true interval of the flow between consecutive frames, which
+# `densetact prepare` rescales to the nominal 1/fps (tactile.flow.rescale_to_interval). A dict by sensor,
+# as FLOW_FEATURES is, because every user looks a sensor's name up.
+FRAME_INTERVAL_FEATURES: dict[str, str] = {sensor: f"{sensor}.frame_interval_s" for sensor in TACTILE_SENSORS}
+# The names of ``observation.state`` in a recording by the gripper with a wrench model (without one, the
+# wrench is left out).
+RECORDED_STATE_FEATURES: tuple[str, ...] = STATE_FEATURES + tuple(FRAME_INTERVAL_FEATURES.values())
 
 FLOW_FEATURES: dict[str, str] = {sensor: f"observation.flow.{sensor}" for sensor in TACTILE_SENSORS}
 FLOW_SHAPE: tuple[int, int, int] = (2, 96, 128)  # magnitude, angle; 768x1024 pooled by 8

@@ -11,11 +11,13 @@ from lerobot_densetact.constants import FLOW_SHAPE
 from lerobot_densetact.tactile.flow import (
     DEFAULT_FLOW_METHOD,
     FLOW_METHODS,
+    INTERVAL_RATIO_LIMITS,
     FlowComputer,
     flow_sequence,
     get_flow_method,
     pool_vectors,
     pooled_flow,
+    rescale_to_interval,
     to_gray,
     vectors_to_polar,
 )
@@ -52,6 +54,32 @@ def test_known_translation_recovers_shift_and_angle(method):
     err = np.angle(np.exp(1j * (ang - expected)))
     assert np.median(np.abs(err)) < 0.1
     assert ang.min() >= 0 and ang.max() < 2 * math.pi
+
+
+def test_a_pair_twice_the_nominal_interval_apart_is_rescaled_to_the_nominal_flow():
+    """A late frame: the texture moves at the same speed, but for 0.2 s instead of 0.1 s, so the pair's flow
+    doubles; rescaled to the 0.1 s nominal interval it is the nominal pair's flow again, its angle kept."""
+    img = _texture(64, 48, blur=1.0)
+    method = "farneback_quarter"
+    nominal = pooled_flow(img, _warp(img, 0.5, 0.125), method)  # 0.5 px at 64 wide: 8 px at 1024
+    late = pooled_flow(img, _warp(img, 1.0, 0.25), method)
+    nominal_mag, late_mag = np.median(_centre(nominal)[0]), np.median(_centre(late)[0])
+    assert late_mag == pytest.approx(2 * nominal_mag, rel=0.05)  # the premise: flow is per frame pair
+    rescaled = rescale_to_interval(late, 0.2, 0.1)
+    assert np.median(_centre(rescaled)[0]) == pytest.approx(nominal_mag, rel=0.03)
+    np.testing.assert_array_equal(rescaled[1], late[1])  # the direction does not depend on the interval
+    np.testing.assert_array_equal(late, pooled_flow(img, _warp(img, 1.0, 0.25), method))  # input untouched
+
+
+def test_interval_rescaling_is_clipped_and_ignores_intervals_that_are_no_time():
+    flow = np.ones((4, *FLOW_SHAPE), dtype=np.float32)
+    intervals = np.array([0.001, 10.0, np.nan, 0.0])  # a stamp glitch, a stall, no stamp, a repeated stamp
+    out = rescale_to_interval(flow, intervals, 0.1)
+    lo, hi = INTERVAL_RATIO_LIMITS
+    np.testing.assert_allclose(out[:, 0].mean(axis=(1, 2)), [hi, lo, 1.0, 1.0])
+    assert (out[:, 1] == 1).all()
+    with pytest.raises(ValueError, match="one interval per map"):
+        rescale_to_interval(flow, np.full(3, 0.1), 0.1)
 
 
 def test_flow_is_in_pixels_of_a_1024x768_image_whatever_the_input_size():

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from lerobot.datasets import LeRobotDataset
 
-from lerobot_densetact.constants import FPS, STATE_FEATURES
+from lerobot_densetact.constants import FPS, RECORDED_STATE_FEATURES, STATE_FEATURES
 from lerobot_densetact.robots.densetact_gripper.driver import close_port
 
 pytestmark = pytest.mark.lerobot_api
@@ -71,7 +71,7 @@ def test_lerobot_record_writes_one_whole_trial_per_episode(tmp_path):
     )
     dataset = LeRobotDataset("local/recorded", root=root)
     assert dataset.fps == FPS and dataset.num_episodes == 2
-    assert dataset.meta.features["observation.state"]["names"] == list(STATE_FEATURES)
+    assert dataset.meta.features["observation.state"]["names"] == list(RECORDED_STATE_FEATURES)
     assert dataset.meta.features["observation.images.tactile_left"]["shape"] == (48, 64, 3)
     state = np.stack([dataset.hf_dataset[i]["observation.state"].numpy() for i in range(len(dataset))])
     episodes = np.asarray(dataset.hf_dataset["episode_index"])

@@ -7,7 +7,13 @@ import pytest
 from fixtures.recorded import IMAGE_KEYS, make_recorded_dataset, sensor_frames
 
 from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
-from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, STATE_FEATURES
+from lerobot_densetact.constants import (
+    FLOW_FEATURES,
+    FLOW_SHAPE,
+    FRAME_INTERVAL_FEATURES,
+    RECORDED_STATE_FEATURES,
+    STATE_FEATURES,
+)
 from lerobot_densetact.data.labels import format_task, parse_task
 from lerobot_densetact.data.prepare import load_flow_metadata
 from lerobot_densetact.data.split import load_split
@@ -83,6 +89,46 @@ def test_metadata_records_the_method(prepared):
     assert meta["compute_size"] == [256, 192] and meta["pool_factor"] == 2
     assert meta["params"]["winsize"] == 8 and meta["reference_size"] == [1024, 768]
     assert "1024x768" in meta["units"] and meta["source"]["frame_size"]["tactile_left"] == [[128, 96]]
+
+
+def test_flow_without_frame_intervals_is_not_rescaled(prepared):
+    _, result = prepared
+    meta = load_flow_metadata(result.root)
+    assert meta["rescaled_to_interval_s"] is None and meta["frame_interval_features"] is None
+
+
+def test_flow_is_rescaled_to_the_nominal_interval_with_the_recorded_frame_intervals(tmp_path):
+    """The same frames recorded with the gripper's frame intervals and without: a pair stamped twice the
+    nominal 0.1 s apart has half the flow, one stamped 1 ms apart (a glitch) four times (the clip)."""
+    intervals = [0.1] * FRAMES
+    intervals[2], intervals[6] = 0.2, 0.001  # frames 2 and 6 move (the fixture's sine stands still at 3, 8)
+    labels = [("cloth", 1)] * 4
+    common = {"labels": labels, "frames": FRAMES, "width": 64, "height": 48, "video": False}
+    plain = make_recorded_dataset(tmp_path / "plain", repo_id="local/plain", **common)
+    stamped = make_recorded_dataset(
+        tmp_path / "stamped", repo_id="local/stamped", frame_intervals_s=intervals, **common
+    )
+    results = {
+        name: prepare(
+            PrepareConfig(DatasetRef(f"local/{name}", root), method=METHOD, num_workers=1, progress=False)
+        )
+        for name, root in (("plain", plain), ("stamped", stamped))
+    }
+    meta = load_flow_metadata(results["stamped"].root)
+    assert meta["rescaled_to_interval_s"] == pytest.approx(0.1)
+    assert meta["frame_interval_features"] == FRAME_INTERVAL_FEATURES
+    assert load_flow_metadata(results["plain"].root)["rescaled_to_interval_s"] is None
+    ds = {name: _read(r.root, r.repo_id).hf_dataset.with_format("numpy") for name, r in results.items()}
+    assert ds["stamped"].features["observation.state"].length == len(RECORDED_STATE_FEATURES)
+    expected = np.ones(FRAMES)
+    expected[2], expected[6] = 0.5, 4.0
+    for key in FLOW_FEATURES.values():
+        plain_flow, stamped_flow = (np.stack(d[key][:FRAMES]) for d in (ds["plain"], ds["stamped"]))
+        moved = plain_flow[:, 0].sum(axis=(1, 2))
+        assert (moved[[2, 6]] > 0.1 * moved.max()).all()  # the rescaled pairs move: no 0 / 0 below
+        ratio = stamped_flow[:, 0].sum(axis=(1, 2)) / np.maximum(moved, 1e-12)
+        np.testing.assert_allclose(ratio[moved > 0], expected[moved > 0], rtol=1e-5)
+        np.testing.assert_array_equal(stamped_flow[:, 1], plain_flow[:, 1])
 
 
 def test_split_is_written_and_stratified(prepared):

@@ -44,7 +44,9 @@ def test_import_writes_a_prepared_dataset(tmp_path):
     state = item["observation.state"].numpy()
     assert np.allclose(state[8:], 2.0) and not state[4:8].any()  # wrench copied, currents absent (0)
     assert np.allclose(item["action"].numpy(), state[:4])
-    assert load_flow_metadata(result.root)["method"] == "paper_release"
+    flow_meta = load_flow_metadata(result.root)
+    assert flow_meta["method"] == "paper_release"
+    assert flow_meta["rescaled_to_interval_s"] is None  # the release has no frame times: per-pair flow
     split = load_split(result.root)
     assert all(len(split["by_class"][str(k)]["test"]) == 1 for k in range(4))
     stats = json.loads((result.root / "meta" / "stats.json").read_text())

@@ -6,7 +6,7 @@ import pytest
 from lerobot.datasets import LeRobotDataset
 
 from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
-from lerobot_densetact.constants import STATE_FEATURES
+from lerobot_densetact.constants import FPS, FRAME_INTERVAL_FEATURES, RECORDED_STATE_FEATURES, STATE_FEATURES
 from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
@@ -44,6 +44,17 @@ def test_one_labelled_episode_per_trial(tmp_path):
     for episode in (0, 1):
         trial = state[episodes == episode]
         assert abs(trial[0, fx]) < 0.2 and trial[:, fx].max() > 1.0  # starts open, then grasps
+
+
+def test_each_frame_carries_its_sensors_frame_interval(tmp_path):
+    """The simulator stamps its frames in simulated time and `densetact simulate` steps it in lockstep, one
+    1/fps per frame: every recorded interval is exactly the nominal one (the first after connect included)."""
+    dataset = simulate(small(tmp_path / "a"))  # two episodes: the second's first frame too
+    assert dataset.meta.features["observation.state"]["names"] == list(RECORDED_STATE_FEATURES)
+    state, _ = states(tmp_path / "a")
+    for name in FRAME_INTERVAL_FEATURES.values():
+        intervals = state[:, RECORDED_STATE_FEATURES.index(name)]
+        np.testing.assert_allclose(intervals, 1 / FPS, rtol=1e-5)
 
 
 def test_same_seed_same_dataset_other_seed_other_trials(tmp_path):

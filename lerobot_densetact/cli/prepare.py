@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_densetact.cli.command import run_command
-from lerobot_densetact.constants import FLOW_FEATURES
+from lerobot_densetact.constants import FLOW_FEATURES, FRAME_INTERVAL_FEATURES
 from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD
@@ -84,6 +84,7 @@ def prepare(cfg: PrepareConfig):
         PrepareResult,
         default_output,
         finish_prepared,
+        nominal_interval_s,
         write_flow_dataset,
     )
     from lerobot_densetact.data.storage import check_compression
@@ -126,9 +127,14 @@ def prepare(cfg: PrepareConfig):
             meta, source_root, output_repo_id, output_root, flow_method.name, tasks, workers, bar.update
         )
     image_features = {s: meta.features[checks.IMAGE_FEATURES[s]] for s in frame_sizes}
+    rescaled_to = nominal_interval_s(meta)
     flow_meta = {
         **flow_method.to_metadata(),
         "features": dict(FLOW_FEATURES),
+        # Each pair's flow magnitude times (1/fps) / its frame interval (tactile.flow.rescale_to_interval),
+        # from the recording's FRAME_INTERVAL_FEATURES; null where it has none (flow per frame pair).
+        "rescaled_to_interval_s": rescaled_to,
+        "frame_interval_features": None if rescaled_to is None else dict(FRAME_INTERVAL_FEATURES),
         "source": {
             "repo_id": cfg.dataset.repo_id,
             "root": str(source_root.resolve()),

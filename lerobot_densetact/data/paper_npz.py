@@ -176,6 +176,9 @@ def import_paper_npz(
         "densetact prepare's vector pooling.",
         "pooling": "as released by the authors",
         "features": dict(FLOW_FEATURES),
+        # The release has no frame times: its flow is per frame pair, as the authors computed it.
+        "rescaled_to_interval_s": None,
+        "frame_interval_features": None,
         "source": {"npz_dir": str(npz_dir.resolve()), "material": material, "classes": list(classes)},
         "missing": {"observation.state": list(CURRENT_FEATURES), "value": 0.0},
         "joints": "commanded positions (what the paper logged), in observation.state and action",

@@ -6,7 +6,9 @@ and ``observation.flow.tactile_right`` (float32 (2, 96, 128): magnitude, angle; 
 :mod:`lerobot_densetact.tactile.flow`), ``observation.state``, ``action`` and any other non-image feature of
 the recording, with the recording's tasks (labels), episode indices and fps, plus:
 
-- ``meta/flow.json``: how the flow was made (method, parameters, resolution, pooling, units, source);
+- ``meta/flow.json``: how the flow was made (method, parameters, resolution, pooling, units, source, and
+  ``rescaled_to_interval_s``: the nominal interval each pair's flow was rescaled to, where the recording
+  carries the cameras' frame intervals, else null; see :func:`nominal_interval_s`);
 - ``meta/split.json``: the per-class stratified train/val/test split (:mod:`lerobot_densetact.data.split`);
 - ``meta/stats.json``: rewritten from the *train* episodes only (:mod:`lerobot_densetact.data.stats`).
 
@@ -26,7 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, TACTILE_SENSORS, VIDEO_BACKEND
+from lerobot_densetact.constants import (
+    FLOW_FEATURES,
+    FLOW_SHAPE,
+    FRAME_INTERVAL_FEATURES,
+    TACTILE_SENSORS,
+    VIDEO_BACKEND,
+)
 from lerobot_densetact.data.checks import IMAGE_FEATURES
 from lerobot_densetact.data.frames import FrameSource
 from lerobot_densetact.data.reader import EpisodeReader
@@ -34,7 +42,7 @@ from lerobot_densetact.data.split import make_split, write_split
 from lerobot_densetact.data.stats import channel_stats, train_only_stats
 from lerobot_densetact.data.storage import recompress_data_files
 from lerobot_densetact.errors import DenseTactError
-from lerobot_densetact.tactile.flow import FlowComputer
+from lerobot_densetact.tactile.flow import FlowComputer, rescale_to_interval
 
 FLOW_META_PATH = "meta/flow.json"
 FLOW_NAMES = ["channel", "height", "width"]  # channel 0 magnitude, 1 angle
@@ -53,6 +61,8 @@ class EpisodeJob:
     fps: int
     method: str
     sources: dict[str, FrameSource] = field(default_factory=dict)  # sensor -> frames
+    # sensor -> (length,) seconds since each frame's previous one; None: flow is not rescaled
+    intervals: dict[str, np.ndarray] | None = None
 
 
 @dataclass
@@ -90,12 +100,34 @@ def flow_dataset_features(meta) -> dict[str, dict]:
     return features
 
 
+def interval_columns(meta) -> dict[str, int] | None:
+    """Where each sensor's frame interval is in ``observation.state`` (sensor -> index), or None if the
+    recording does not carry them all (the paper's data, recordings made before the gripper reported them)."""
+    names = list((meta.features.get("observation.state") or {}).get("names") or [])
+    if not all(name in names for name in FRAME_INTERVAL_FEATURES.values()):
+        return None
+    return {sensor: names.index(name) for sensor, name in FRAME_INTERVAL_FEATURES.items()}
+
+
+def nominal_interval_s(meta) -> float | None:
+    """The interval (s) that prepare rescales each frame pair's flow to, ``meta/flow.json``'s
+    ``rescaled_to_interval_s``: the dataset's nominal 1/fps where it carries the cameras' frame intervals,
+    else None (its flow is per frame pair, as recorded)."""
+    return None if interval_columns(meta) is None else 1.0 / float(meta.fps)
+
+
 def episode_jobs(meta, root: Path, method: str) -> list[EpisodeJob]:
-    """One flow job per episode of the recording, naming where each sensor's frames are."""
+    """One flow job per episode of the recording, naming where each sensor's frames are and, where the
+    recording has them, each frame's interval since the one before."""
+    columns = interval_columns(meta)
+    states = None if columns is None else EpisodeReader(root, ["observation.state"], dtype=np.float64)
     jobs = []
     for row in meta.episodes:
         ep = int(row["episode_index"])
         job = EpisodeJob(ep, int(row["length"]), int(meta.fps), method)
+        if states is not None:
+            state = states.episode(ep)["observation.state"]
+            job.intervals = {sensor: state[:, i] for sensor, i in columns.items()}
         for sensor, key in IMAGE_FEATURES.items():
             if meta.features[key]["dtype"] == "video":
                 job.sources[sensor] = FrameSource(
@@ -129,6 +161,8 @@ def compute_episode_flows(job: EpisodeJob) -> tuple[int, dict[str, np.ndarray], 
             raise DenseTactError(
                 f"Episode {job.episode_index}: {n} {sensor} frames, its length is {job.length}."
             )
+        if job.intervals is not None:  # each pair as if it were 1/fps apart (frame 0's zeros stay zeros)
+            out = rescale_to_interval(out, job.intervals[sensor][: job.length], 1.0 / job.fps)
         flows[FLOW_FEATURES[sensor]] = out
         stats[FLOW_FEATURES[sensor]] = channel_stats(out)
     return job.episode_index, flows, sizes, stats

@@ -249,6 +249,7 @@ class SimFrameSource:
         self.next_t = session.now()
         self.closed = False
         self._last_frame: np.ndarray | None = None
+        self.last_capture_s: float | None = None  # the simulated time of the frame `grab` returned last
         # The staged faults that strike this sensor.
         self.own_faults = (faults.CAMERA_FAULTS if side == faults.FAULTY_CAMERA else ()) + (
             ("wrench_nan",) if with_wrench else ()
@@ -283,6 +284,7 @@ class SimFrameSource:
         else:
             frame = renderer.render(state)
         self._last_frame = frame
+        self.last_capture_s = now  # stamped in simulated time, as a V4L2 driver stamps its buffers
         self.next_t = max(self.next_t + self.period, now)  # a camera that falls behind skips frames
         return frame, wrench
 

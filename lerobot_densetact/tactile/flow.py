@@ -272,3 +272,48 @@ def pooled_flow(
     computer = FlowComputer(method)
     size = computer.method.compute_size
     return computer.pair(to_gray(prev, size), to_gray(nxt, size))
+
+
+# How far the flow of one frame pair may be rescaled to the nominal interval (nominal / true interval). A
+# DenseTact camera gives 30 fps, so two distinct frames are at least 1/30 s apart, a third of the paper's
+# 0.1 s: a shorter interval is a stamp glitch (a repeated or reordered buffer time), and dividing by it
+# would blow the flow up, hence at most 4. A gap of up to 4 nominal intervals (0.4 s at 10 Hz, a tenth of
+# the 4 s rub period, over which the rub's displacement still grows nearly in proportion to time) is
+# rescaled in full; a longer stall is not a proportionally larger displacement, so it is held at 1/4.
+INTERVAL_RATIO_LIMITS: tuple[float, float] = (0.25, 4.0)
+
+
+def interval_ratio(
+    interval_s: float | np.ndarray,
+    nominal_s: float,
+    limits: tuple[float, float] = INTERVAL_RATIO_LIMITS,
+) -> np.ndarray:
+    """``nominal_s / interval_s``, clipped to ``limits`` (:data:`INTERVAL_RATIO_LIMITS` says why), as float32.
+
+    An interval that is not a positive finite number says nothing about the pair: its ratio is 1."""
+    interval = np.asarray(interval_s, dtype=np.float64)
+    valid = np.isfinite(interval) & (interval > 0)
+    ratio = np.ones_like(interval)
+    np.divide(nominal_s, interval, out=ratio, where=valid)
+    return np.clip(ratio, *limits).astype(np.float32)
+
+
+def rescale_to_interval(
+    flow: np.ndarray,
+    interval_s: float | np.ndarray,
+    nominal_s: float,
+    limits: tuple[float, float] = INTERVAL_RATIO_LIMITS,
+) -> np.ndarray:
+    """Pooled flow of frame pairs ``interval_s`` apart as if they were ``nominal_s`` apart: a new array.
+
+    Flow is a displacement per frame pair, so a dropped or late frame (an interval of twice the nominal one)
+    doubles it and would look like a rub twice as fast; scaling the magnitude by ``nominal_s / interval_s``
+    makes it a velocity in pixels per nominal interval. The angle (the direction) is unchanged. ``flow`` is
+    one (2, H, W) map with a scalar ``interval_s``, or (T, 2, H, W) with a (T,) ``interval_s``; the ratio is
+    clipped to ``limits`` (:func:`interval_ratio`)."""
+    flow = np.array(flow, dtype=np.float32, copy=True)
+    ratio = interval_ratio(interval_s, nominal_s, limits)
+    if ratio.shape != flow.shape[:-3]:
+        raise ValueError(f"{ratio.shape} intervals for flow of shape {flow.shape}: one interval per map.")
+    flow[..., 0, :, :] *= ratio[..., None, None]
+    return flow

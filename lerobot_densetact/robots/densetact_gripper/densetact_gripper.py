@@ -32,6 +32,8 @@ from lerobot.utils.decorators import check_if_already_connected, check_if_not_co
 from lerobot_densetact.cameras.densetact import DenseTactCamera
 from lerobot_densetact.constants import (
     CURRENT_FEATURES,
+    FPS,
+    FRAME_INTERVAL_FEATURES,
     JOINT_LIMITS_RAD,
     JOINTS,
     MOTOR_IDS,
@@ -39,6 +41,7 @@ from lerobot_densetact.constants import (
     POSITION_FEATURES,
     TACTILE_LEFT,
     TACTILE_RIGHT,
+    TACTILE_SENSORS,
     WRENCH_FEATURES,
 )
 from lerobot_densetact.errors import DenseTactError
@@ -150,7 +153,9 @@ class DenseTactGripper(Robot):
     @cached_property
     def observation_features(self) -> dict[str, type | tuple]:
         wrench = WRENCH_FEATURES if self.config.uses_wrench else ()
-        floats = dict.fromkeys(POSITION_FEATURES + CURRENT_FEATURES + wrench, float)
+        # The sensors' frame intervals come last, so that the state the classifier reads keeps its order.
+        intervals = tuple(FRAME_INTERVAL_FEATURES.values())
+        floats = dict.fromkeys(POSITION_FEATURES + CURRENT_FEATURES + wrench + intervals, float)
         images = {
             name: (cam.height, cam.width, 3)
             for name, cam in [
@@ -404,11 +409,21 @@ class DenseTactGripper(Robot):
             normal_force = self.force_from_current.normal_force(q, np.array([currents[j] for j in JOINTS]))
         obs[TACTILE_LEFT] = left
         obs[TACTILE_RIGHT] = self.cameras[TACTILE_RIGHT].async_read(timeout_ms=1000)
+        for sensor in TACTILE_SENSORS:
+            obs[FRAME_INTERVAL_FEATURES[sensor]] = self._frame_interval_s(sensor)
         for name in self.config.cameras:
             obs[name] = self.cameras[name].read_latest()
         self.normal_force_n = normal_force
         self._update_grasp_hold(normal_force, positions)
         return obs
+
+    def _frame_interval_s(self, sensor: str) -> float:
+        """The time between the frame of ``sensor`` just read and the one before, on the camera's clock.
+
+        The first frame after connect has none before it: it gets the nominal 1/FPS of the project's
+        recordings, a plausible value that nothing reads (flow is zero on an episode's first frame)."""
+        interval = self.cameras[sensor].frame_interval_s
+        return 1.0 / FPS if interval is None else float(interval)
 
     def _wrench_normal_force(self, wrench: np.ndarray | None) -> float:
         if wrench is None:
