@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from lerobot_densetact.cameras.densetact import DenseTactCamera, DenseTactCameraConfig
-from lerobot_densetact.constants import STATE_FEATURES
+from lerobot_densetact.constants import (
+    FPS,
+    FRAME_INTERVAL_FEATURES,
+    RECORDED_STATE_FEATURES,
+    STATE_FEATURES,
+    WRENCH_FEATURES,
+)
 from lerobot_densetact.protocol import PAPER
 from lerobot_densetact.robots.densetact_gripper import (
     DenseTactGripper,
@@ -73,6 +79,19 @@ def test_observation_matches_its_features(gripper):
     # Calibrated at the assembly zero, the gripper reads the open pose it rests in.
     assert obs["left_proximal.pos"] == pytest.approx(np.degrees(-0.9), abs=0.5)
     assert obs["right_distal.pos"] == pytest.approx(np.degrees(-1.8), abs=0.5)
+
+
+def test_each_sensor_reports_the_interval_since_its_previous_frame(gripper):
+    """On the camera's own clock (simulated time here): the nominal 1/fps before a first interval exists,
+    then the time the world moved between two observations, a late one included."""
+    names = list(FRAME_INTERVAL_FEATURES.values())
+    assert list(gripper.observation_features)[len(STATE_FEATURES) : len(RECORDED_STATE_FEATURES)] == names
+    seen = []
+    for step in (0.1, 0.1, 0.2, 0.1):
+        obs = gripper.get_observation()
+        seen.append([obs[name] for name in names])
+        gripper.sim.advance(step)
+    np.testing.assert_allclose(seen, [[1 / FPS] * 2, [0.1] * 2, [0.1] * 2, [0.2] * 2], rtol=1e-6)
 
 
 def test_closing_stops_at_the_force_threshold_whatever_is_commanded(gripper):
@@ -242,7 +261,7 @@ def test_a_silent_motor_is_named(tmp_path):
 
 def test_a_camera_that_does_not_open_says_how_to_find_one():
     camera = DenseTactCamera(DenseTactCameraConfig(index_or_path=Path("/dev/video-none"), width=W, height=H))
-    with pytest.raises(ConnectionError, match="lerobot-find-cameras"):
+    with pytest.raises(ConnectionError, match="densetact find-cameras"):
         camera.connect()
 
 
@@ -376,7 +395,7 @@ def test_without_a_wrench_model_the_force_comes_from_the_motors(tmp_path, monkey
     config = gripper_config(tmp_path, layers=2, seed=5)
     config.force_source = "motor_current"
     robot = DenseTactGripper(config)
-    assert not any(name.startswith("tactile_left.f") for name in robot.observation_features)
+    assert set(WRENCH_FEATURES).isdisjoint(robot.observation_features)
     robot.connect()
     try:
         monkeypatch.setattr("builtins.input", lambda prompt="": "")

@@ -10,12 +10,14 @@ COMMANDS = {
     "evaluate": "test accuracy, confusion matrix and t-SNE of a trained layer classifier",
     "add-layers": "a copy of a recorded dataset with the layer probabilities, for a downstream policy",
     "calibrate-wrench": "fit the tactile image-to-wrench estimator on frames paired with reference wrenches",
+    "find-cameras": "list the cameras, mark the DenseTacts, save a frame of each, print the gripper's flags",
 }
 
 
 def usage() -> str:
     lines = ["usage: densetact <command> [--flag=value ...]   (densetact <command> --help for its flags)", ""]
-    lines += [f"  {name:<10} {text}" for name, text in COMMANDS.items()]
+    width = max(map(len, COMMANDS))  # the longest name sets the column, so every description lines up
+    lines += [f"  {name:<{width}}  {text}" for name, text in COMMANDS.items()]
     lines += [
         "",
         "Training is stock LeRobot: lerobot-train --policy.type=layer_classifier --dataset.root=...",

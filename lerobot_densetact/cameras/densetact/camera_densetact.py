@@ -71,7 +71,7 @@ class V4L2FrameSource:
         cv2.setNumThreads(1)
         if config.index_or_path is None:
             raise ValueError(
-                "This DenseTact camera has no device: set its index_or_path (`lerobot-find-cameras opencv`)."
+                "This DenseTact camera has no device: set its index_or_path (`densetact find-cameras` lists them)."
             )
         self.name = name or str(config.index_or_path)
         device = f"DenseTact camera {self.name}" + (f" ({config.index_or_path})" if name else "")
@@ -80,7 +80,7 @@ class V4L2FrameSource:
             self.capture.release()
             raise ConnectionError(
                 f"Could not open the DenseTact camera at {config.index_or_path!r}. Check that the sensor is "
-                "plugged in and not used by another program; `lerobot-find-cameras opencv` lists the cameras."
+                "plugged in and not used by another program; `densetact find-cameras` lists the cameras."
             )
         flag = f"--robot.{name}" if name else "the camera's config"
         try:
@@ -205,7 +205,7 @@ class DenseTactCamera(Camera):
         return bool(getattr(self.source, "on_demand", False))
 
     @staticmethod
-    def find_cameras(probe: bool = True) -> list[dict[str, Any]]:
+    def find_cameras(probe: bool = True, frames: bool = False) -> list[dict[str, Any]]:
         """The cameras OpenCV finds, each marked whether it looks like a DenseTact.
 
         LeRobot 0.7.1's ``lerobot-find-cameras`` knows only ``opencv`` and ``realsense`` and calls those
@@ -214,6 +214,8 @@ class DenseTactCamera(Camera):
         does not open). This lists the same cameras, and with ``probe`` reads a frame from each: a
         DenseTact is one on which :func:`~lerobot_densetact.tactile.fov.find_fov` finds a dome
         (``"densetact": True`` and its ``"fov"``). Run it with the sensors' LEDs on and nothing touching them.
+        With ``probe`` and ``frames``, each also carries the RGB frame it was judged on (``"frame"``, None where
+        the device gave none), for ``densetact find-cameras`` to save.
         """
         from lerobot.cameras.opencv import OpenCVCamera
 
@@ -221,7 +223,10 @@ class DenseTactCamera(Camera):
         for info in OpenCVCamera.find_cameras():
             info = dict(info)
             if probe:
-                fov = _probe_fov(info["id"])
+                frame = _probe_frame(info["id"])
+                fov = _fov_on(frame)
+                if frames:
+                    info["frame"] = frame
                 info["densetact"] = fov is not None
                 if fov is not None:
                     info["fov"] = {
@@ -396,9 +401,9 @@ class DenseTactCamera(Camera):
         logger.info(f"{self} disconnected.")
 
 
-def _probe_fov(index_or_path: int | str | Path) -> FieldOfView | None:
-    """The field of view on a frame of the camera at ``index_or_path``; None if it does not open, gives
-    no frame, or shows no dome."""
+def _probe_frame(index_or_path: int | str | Path) -> np.ndarray | None:
+    """An RGB frame of the camera at ``index_or_path``, the last of a few; None if it does not open or gives
+    no frame (the second video node of a UVC camera carries metadata and gives none)."""
     capture = open_capture(index_or_path)
     try:
         if not capture.isOpened():
@@ -407,8 +412,16 @@ def _probe_fov(index_or_path: int | str | Path) -> FieldOfView | None:
         for _ in range(5):  # the first frames of a UVC camera are often dark while its gain settles
             ok, bgr = capture.read()
             frame = bgr if ok else frame
-        return None if frame is None else find_fov(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
-    except FieldOfViewNotFound:
-        return None
+        return None if frame is None else cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
     finally:
         capture.release()
+
+
+def _fov_on(frame: np.ndarray | None) -> FieldOfView | None:
+    """The DenseTact dome's field of view on ``frame``; None for no frame or no dome on it."""
+    if frame is None:
+        return None
+    try:
+        return find_fov(frame)
+    except FieldOfViewNotFound:
+        return None

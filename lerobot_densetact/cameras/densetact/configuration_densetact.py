@@ -13,7 +13,7 @@ class DenseTactCameraConfig(CameraConfig):
     exposure would change the image brightness as the contact patch grows and show up as false flow.
 
     Attributes:
-        index_or_path: V4L2 device index or path (``lerobot-find-cameras opencv`` lists them). None
+        index_or_path: V4L2 device index or path (``densetact find-cameras`` lists them). None
             leaves it to the gripper, which gives its two sensors devices 0 and 2 (a field default could not
             differ between the two, and a flag such as ``--robot.tactile_right.width`` rebuilds the config
             from the field defaults).

@@ -101,7 +101,7 @@ class DenseTactGripperConfig(RobotConfig):
             raise ValueError(
                 f"Both DenseTact sensors are set to the same camera {left.index_or_path!r}: give each its own "
                 "with --robot.tactile_left.index_or_path and --robot.tactile_right.index_or_path "
-                "(`lerobot-find-cameras opencv` lists them)."
+                "(`densetact find-cameras` lists them)."
             )
         if (left.width, left.height) != (right.width, right.height):
             raise ValueError(
