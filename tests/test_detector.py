@@ -10,7 +10,12 @@ import pytest
 import torch
 from lerobot.utils.constants import OBS_STATE
 
-from lerobot_densetact.constants import FLOW_FEATURES, TACTILE_SENSORS, WRENCH_FEATURES
+from lerobot_densetact.constants import (
+    FLOW_FEATURES,
+    FRAME_INTERVAL_FEATURES,
+    TACTILE_SENSORS,
+    WRENCH_FEATURES,
+)
 from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.data.reader import EpisodeReader
 from lerobot_densetact.data.split import load_split
@@ -19,7 +24,7 @@ from lerobot_densetact.detector.settling import calibrate_settling, stream_episo
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.eval.predict import window
 from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
-from lerobot_densetact.tactile.flow import FlowComputer
+from lerobot_densetact.tactile.flow import FlowComputer, rescale_to_interval
 
 WIDTH, HEIGHT = 128, 96
 
@@ -110,6 +115,36 @@ def test_observations_give_the_flow_a_prepared_dataset_would_hold(image_detector
         f = flow(frame)
         want = reference.update_flow({s: f for s in TACTILE_SENSORS}, state)
         np.testing.assert_allclose(got.probabilities, want.probabilities, atol=1e-6)
+
+
+def test_a_model_trained_on_rescaled_flow_gets_each_frame_rescaled_by_its_interval(policy_and_pre, episode):
+    """As `densetact prepare` rescaled the training flow with the recorded frame intervals, the detector
+    rescales each live frame's flow with the interval the gripper reports for it."""
+    policy, pre = policy_and_pre
+    flow_info = {
+        "method": "farneback_quarter",
+        "source": {"frame_size": {s: [[WIDTH, HEIGHT]] for s in TACTILE_SENSORS}},
+        "rescaled_to_interval_s": 0.1,
+    }
+    trained, policy.config.flow_info = policy.config.flow_info, json.dumps(flow_info)
+    try:
+        detector, reference = LayerDetector(policy, pre), LayerDetector(policy, pre)
+        assert detector.nominal_interval_s == 0.1
+        flow = FlowComputer("farneback_quarter")
+        for t, interval in enumerate((0.1, 0.1, 0.2, 0.1)):
+            frame = _texture(np.random.default_rng(3), 2 * t)
+            state = episode[OBS_STATE][t]
+            obs = _observation({s: frame for s in TACTILE_SENSORS}, state, detector.state_names)
+            obs.update({FRAME_INTERVAL_FEATURES[s]: interval for s in TACTILE_SENSORS})
+            got = detector.update(obs)
+            f = rescale_to_interval(flow(frame), interval, 0.1)
+            want = reference.update_flow({s: f for s in TACTILE_SENSORS}, state)
+            np.testing.assert_allclose(got.probabilities, want.probabilities, atol=1e-6)
+        del obs[FRAME_INTERVAL_FEATURES["tactile_right"]]
+        with pytest.raises(DenseTactError, match="tactile_right.frame_interval_s"):
+            detector.update(obs)
+    finally:
+        policy.config.flow_info = trained
 
 
 def test_repeated_and_missing_frames_are_bridged_and_counted(image_detector, episode):

@@ -54,15 +54,24 @@ class AddLayersResult:
 
 
 def episode_probabilities(
-    detector, sources: dict, state: np.ndarray | None, episode: int, length: int, fps: int
+    detector,
+    sources: dict,
+    state: np.ndarray | None,
+    episode: int,
+    length: int,
+    fps: int,
+    intervals: dict[str, np.ndarray] | None = None,
 ):
-    """(length, 4) float32: the detector's probabilities after each frame of one episode, from its start."""
+    """(length, 4) float32: the detector's probabilities after each frame of one episode, from its start.
+    ``intervals``: each sensor's recorded frame intervals, where the dataset has them."""
     detector.reset()
     frames = {sensor: source.frames(episode, length, fps) for sensor, source in sources.items()}
     out = np.zeros((length, 4), dtype=np.float32)
     for t in range(length):
         images = {sensor: next(it) for sensor, it in frames.items()}
-        out[t] = detector.update_frames(images, None if state is None else state[t]).probabilities
+        given = None if intervals is None else {s: float(v[t]) for s, v in intervals.items()}
+        row = None if state is None else state[t]
+        out[t] = detector.update_frames(images, row, intervals_s=given).probabilities
     return out
 
 
@@ -134,6 +143,7 @@ def add_layers(cfg: AddLayersConfig) -> AddLayersResult:
                 job.episode_index,
                 job.length,
                 job.fps,
+                job.intervals,
             )
             if cfg.rollout_state:
                 positions[job.episode_index] = state[:, [names.index(n) for n in POSITION_FEATURES]]

@@ -10,6 +10,10 @@ The window is the one the classifier was trained and evaluated on: ``n_frames`` 
 apart, starting at the trial's frame 0 while the trial is younger than a window (frames not seen yet are
 padding, exactly as at the end of a short episode), then the most recent full window. The estimate at the
 end of the first window is therefore the one ``densetact evaluate`` scores.
+
+Beside the classifier, a :class:`~lerobot_densetact.detector.change.ChangeDetector` watches how far the
+proximal joints have closed on the stack, for the stack changing mid-rub. Once it has, ``LayerEstimate.changed`` says so and the estimate
+no longer counts as settled: its window holds the stack as it was.
 """
 
 from __future__ import annotations
@@ -24,9 +28,16 @@ import numpy as np
 import torch
 from lerobot.utils.constants import OBS_STATE
 
-from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, TACTILE_SENSORS
+from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE, FRAME_INTERVAL_FEATURES, TACTILE_SENSORS
+from lerobot_densetact.detector.change import SQUEEZE_CHANNELS, ChangeDetector
 from lerobot_densetact.errors import PREPARE_HINT, DenseTactError
-from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD, FLOW_METHODS, FlowComputer
+from lerobot_densetact.protocol import PAPER, TrialProtocol
+from lerobot_densetact.tactile.flow import (
+    DEFAULT_FLOW_METHOD,
+    FLOW_METHODS,
+    FlowComputer,
+    rescale_to_interval,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +56,8 @@ class LayerEstimate:
     settled: bool  # confident enough to act on (see Settling)
     frames: int  # frames since reset, bridged ones included
     bridged: int  # frames since reset that were repeated or missing and were filled in
+    changed: bool = False  # the stack changed mid-rub (a sheet pulled out): the count is the old stack's
+    changed_at: int | None = None  # the frame (since reset) at which the change was seen
 
 
 @dataclass(frozen=True)
@@ -69,7 +82,16 @@ class Settling:
 class LayerDetector:
     """A trained layer classifier, fed one frame at a time."""
 
-    def __init__(self, policy, preprocessor, settling: Settling | None = None):
+    def __init__(
+        self,
+        policy,
+        preprocessor,
+        settling: Settling | None = None,
+        protocol: TrialProtocol = PAPER,
+        fps: float = 10.0,
+    ):
+        """``protocol`` and ``fps``: the trial the gripper runs (the rub teleoperator's), which places the
+        rub in time for the change detector."""
         self.policy = policy.eval()
         self.preprocessor = preprocessor
         self.config = policy.config
@@ -90,9 +112,16 @@ class LayerDetector:
         self.flow_method = {PAPER_RELEASE: "farneback"}.get(self.trained_flow, self.trained_flow)
         if self.flow_method not in FLOW_METHODS:
             self.flow_method = None
+        # A model trained on flow rescaled to the recording's nominal interval (`densetact prepare` with the
+        # cameras' frame intervals) is given flow rescaled the same way; None: flow as computed.
+        self.nominal_interval_s: float | None = flow_info.get("rescaled_to_interval_s")
         sizes = (flow_info.get("source") or {}).get("frame_size") or {}
         self.frame_sizes = {s: [tuple(x) for x in sizes[s]] for s in self.sensors if sizes.get(s)}
         self._flow = {s: FlowComputer(self.flow_method) for s in self.sensors} if self.flow_method else {}
+        self.protocol, self.fps = protocol, float(fps)
+        # Built at the first frame, from the channels that frame holds (a gripper without a wrench model
+        # reports none); from state_names when fed state vectors.
+        self.change_detector: ChangeDetector | None = None
         self.reset()
 
     @classmethod
@@ -124,6 +153,8 @@ class LayerDetector:
         self._last_flows: dict[str, np.ndarray] = {}
         for computer in self._flow.values():
             computer.reset()
+        if self.change_detector is not None:
+            self.change_detector.reset()
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return self.policy.state_dict()
@@ -153,13 +184,34 @@ class LayerDetector:
                     f"(--robot.tactile_left.wrench_checkpoint) or use a model trained without the wrench."
                 )
             state = np.array([observation[n] for n in self.state_names], dtype=np.float32)
-        return self.update_frames({s: observation[s] for s in self.sensors}, state, missed_frames)
+        motors = {n: float(observation[n]) for n in SQUEEZE_CHANNELS if n in observation}
+        intervals = None
+        if self.nominal_interval_s is not None:
+            keys = {s: FRAME_INTERVAL_FEATURES[s] for s in self.sensors}
+            absent = [k for k in keys.values() if k not in observation]
+            if absent:
+                raise DenseTactError(
+                    f"The observation has no {absent}: the model was trained on flow rescaled to the "
+                    f"recording's {self.nominal_interval_s:g} s frame interval with each frame's own interval "
+                    f"(`densetact prepare`), so it needs them; the densetact_gripper robot reports them."
+                )
+            intervals = {s: float(observation[k]) for s, k in keys.items()}
+        images = {s: observation[s] for s in self.sensors}
+        return self.update_frames(images, state, missed_frames, motors, intervals)
 
     def update_frames(
-        self, images: dict[str, np.ndarray], state: np.ndarray | None, missed_frames: int = 0
+        self,
+        images: dict[str, np.ndarray],
+        state: np.ndarray | None,
+        missed_frames: int = 0,
+        motors: dict[str, float] | None = None,
+        intervals_s: dict[str, float] | None = None,
     ) -> LayerEstimate:
         """The estimate after one more frame: ``images`` sensor -> (H, W, 3) uint8 RGB, ``state`` in
-        :attr:`state_names` order (None for a model without state inputs)."""
+        :attr:`state_names` order (None for a model without state inputs). ``motors``: the frame's joint
+        positions by name, for the change detector; by default those of ``state``. ``intervals_s``: each
+        sensor's time since its previous frame, for a model trained on rescaled flow
+        (:attr:`nominal_interval_s`); None takes the frames to be the nominal interval apart."""
         if self.flow_method is None:
             raise DenseTactError(
                 f"The model was trained on flow made by {self.trained_flow!r}, which the detector cannot compute "
@@ -178,7 +230,14 @@ class LayerDetector:
             else:
                 flows[sensor] = self._flow[sensor](image)
                 self._last_images[sensor] = image
-        return self.update_flow(flows, state, missed_frames, bridged=repeated)
+                if self.nominal_interval_s is not None and intervals_s is not None:
+                    flows[sensor] = rescale_to_interval(
+                        flows[sensor], intervals_s[sensor], self.nominal_interval_s
+                    )
+        rescaled = self.nominal_interval_s is not None and intervals_s is not None
+        return self.update_flow(
+            flows, state, missed_frames, bridged=repeated, motors=motors, rescaled=rescaled
+        )
 
     def update_flow(
         self,
@@ -186,9 +245,13 @@ class LayerDetector:
         state: np.ndarray | None,
         missed_frames: int = 0,
         bridged: bool = False,
+        motors: dict[str, float] | None = None,
+        rescaled: bool = False,
     ) -> LayerEstimate:
         """The estimate after one more frame given its flow (sensor -> (2, 96, 128), as in a prepared
-        dataset) instead of its images: for prepared datasets, and the last step of :meth:`update`."""
+        dataset) instead of its images: for prepared datasets, and the last step of :meth:`update`.
+        ``rescaled``: the flow is already per nominal frame interval, so frames missed before it repeat it
+        without sharing its magnitude."""
         for sensor in self.sensors:
             if sensor not in flows:
                 raise DenseTactError(f"No flow for {sensor}: the model reads {self.sensors}. {PREPARE_HINT}.")
@@ -199,7 +262,7 @@ class LayerDetector:
         self._last_flows = {s: np.asarray(flows[s], dtype=np.float32) for s in self.sensors}
         steps = 1 + max(0, int(missed_frames))
         per_step = dict(self._last_flows)
-        if steps > 1:  # the flow spans several frame intervals: share its magnitude among them
+        if steps > 1 and not rescaled:  # the flow spans several frame intervals: share its magnitude
             for sensor, flow in per_step.items():
                 flow = flow.copy()
                 flow[0] /= steps
@@ -207,9 +270,30 @@ class LayerDetector:
         token = self._token(per_step, state)
         for _ in range(steps):
             self._tokens.append(token)
+        self._watch(state, motors, steps)
         self._frames += steps
         self._bridged += steps - 1 + int(bridged)
         return self._estimate()
+
+    def _watch(self, state: np.ndarray | None, motors: dict[str, float] | None, steps: int) -> None:
+        """Feed the change detector this frame's squeeze channels (missed frames are holes to it). A trial
+        whose first frame lacks them (a model without state, fed state vectors) is not watched."""
+        if motors is None and state is not None:
+            motors = {
+                n: float(v) for n, v in zip(self.state_names, state, strict=True) if n in SQUEEZE_CHANNELS
+            }
+        if self.change_detector is None and self._frames == 0 and motors:
+            names = [n for n in SQUEEZE_CHANNELS if n in motors]
+            self.change_detector = ChangeDetector(names, fps=self.fps, protocol=self.protocol)
+        if self.change_detector is None:
+            return
+        absent = [n for n in self.change_detector.names if n not in (motors or {})]
+        if absent:
+            raise DenseTactError(
+                f"This frame has no {absent}, which the trial's first frame had: the change detector compares "
+                f"each channel with the same one a rub period earlier. Give every frame the same entries."
+            )
+        self.change_detector.update(np.array([motors[n] for n in self.change_detector.names]), steps=steps)
 
     def _check_image(self, sensor: str, image: np.ndarray) -> None:
         if image.ndim != 3 or image.shape[2] != 3:
@@ -253,12 +337,15 @@ class LayerDetector:
         layers = int(probs.argmax())
         seen = min(1.0, self._frames / span)
         confidence = float(probs[layers])
+        change = self.change_detector.change if self.change_detector is not None else None
         return LayerEstimate(
             probabilities=probs.astype(np.float32),
             layers=layers,
             confidence=confidence,
             seen=seen,
-            settled=self.settling.settled(confidence, seen),
+            settled=change is None and self.settling.settled(confidence, seen),
             frames=self._frames,
             bridged=self._bridged,
+            changed=change is not None,
+            changed_at=None if change is None else change.frame,
         )

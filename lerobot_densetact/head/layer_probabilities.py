@@ -30,7 +30,7 @@ from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE, POLICY_PREPROCESSOR_DEFAULT_NAME
 
-from lerobot_densetact.constants import NUM_CLASSES, POSITION_FEATURES
+from lerobot_densetact.constants import FRAME_INTERVAL_FEATURES, NUM_CLASSES, POSITION_FEATURES
 from lerobot_densetact.errors import DenseTactError
 
 LAYER_FEATURE = OBS_ENV_STATE
@@ -71,6 +71,13 @@ class DetectorFeed:
         self._take = [
             (i, self.state_names.index(n)) for i, n in enumerate(detector.state_names) if n in needed
         ]
+        # The cameras' frame intervals, where the batch's state holds them (lerobot-rollout's does not: the
+        # flow is then taken to be the nominal interval apart).
+        self._intervals = {
+            s: self.state_names.index(FRAME_INTERVAL_FEATURES[s])
+            for s in detector.sensors
+            if FRAME_INTERVAL_FEATURES[s] in self.state_names
+        }
 
     def __call__(self, observation: dict[str, Any]):
         """The detector's estimate after the batch's frame."""
@@ -101,7 +108,11 @@ class DetectorFeed:
             state = np.zeros(len(det.state_names), dtype=np.float32)
             for i, j in self._take:
                 state[i] = given[j]
-        return det.update_frames(images, state)
+        intervals = None
+        if self._intervals and len(self._intervals) == len(det.sensors):
+            given = observation[OBS_STATE].reshape(-1).detach().cpu().numpy()
+            intervals = {s: float(given[j]) for s, j in self._intervals.items()}
+        return det.update_frames(images, state, intervals_s=intervals)
 
 
 def detector_from_config(config_dict: dict, settling_threshold: float | None):

@@ -61,6 +61,9 @@ class Trial:
     closing_force_estimate_n: float = math.nan
     wrench_estimate: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
     protocol: TrialProtocol = PAPER
+    # When a sheet was pulled out of the stack mid-rub (``remove_layer_at_s``), and how many were left.
+    layer_removed_at_s: float | None = None
+    layers_after: int | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -94,6 +97,7 @@ def simulate_trial(
     settle_s: float | None = None,
     open_s: float | None = None,
     hold_open_s: float | None = None,
+    remove_layer_at_s: float | None = None,
 ) -> Trial:
     """Run one trial of ``protocol`` (:data:`~lerobot_densetact.protocol.PAPER` by default).
 
@@ -116,6 +120,10 @@ def simulate_trial(
     ``running_mean`` (the force window), ``closing_steps``, ``closing_step_s``, ``rub_amplitude_rad``,
     ``rub_period_s``, ``rub_duration_s`` (rub_periods = rub_duration_s / rub_period_s), ``idle_s``,
     ``settle_s``, ``open_s`` (the release) and ``hold_open_s``.
+
+    ``remove_layer_at_s`` pulls one sheet out of the stack (:meth:`World.remove_layer`) at that time into
+    the trial, which must fall in the rub: the stack a detector must notice changing under its fingers (the
+    paper's future work). The labels stay the trial's ``layers``; ``layers_after`` says what was left.
     """
     check_positive("fps", fps)
     check_positive("control_dt_s", control_dt_s)
@@ -136,6 +144,15 @@ def simulate_trial(
         protocol = protocol.replace(**changes)
     if rub_duration_s is not None:
         protocol = protocol.replace(rub_periods=rub_duration_s / protocol.rub_period_s)
+    starts = protocol.phase_starts
+    if remove_layer_at_s is not None:
+        if not starts["rub"] <= remove_layer_at_s < starts["release"]:
+            raise ValueError(
+                f"remove_layer_at_s={remove_layer_at_s} is outside the rub ({starts['rub']:g} s to "
+                f"{starts['release']:g} s into the trial): a sheet is pulled out of a stack that is being rubbed."
+            )
+        if layers == 0:
+            raise ValueError("remove_layer_at_s needs a layer to remove; this trial has layers=0.")
     world = World(material, layers, seed, width, height, physics_hz, compression=compression)
     p = world.params
     for m in world.motors:
@@ -184,7 +201,6 @@ def simulate_trial(
                 state["now"] = max(state["now"], t_end)
                 return
 
-    starts = protocol.phase_starts
     # frames at k / fps for k < trial_s * fps: as many as a recorded episode of trial_s holds
     n_frames = math.ceil(starts["done"] * fps - 1e-9)
     write(open_pose)
@@ -223,9 +239,15 @@ def simulate_trial(
     n_ctrl = int(round(protocol.rub_s / control_dt_s))
     shear, slip = [], []
     slips0 = world.slip_events
+    removed_at = None
     for i in range(n_ctrl):
+        t_next = t0 + (i + 1) * control_dt_s
+        if removed_at is None and remove_layer_at_s is not None and t_next > remove_layer_at_s + 1e-9:
+            run_until(remove_layer_at_s)
+            world.remove_layer()
+            removed_at = world.time_s
         write(protocol.rub_pose(i * control_dt_s, closed))
-        run_until(t0 + (i + 1) * control_dt_s)
+        run_until(t_next)
         shear.append(world.shear_force)
         slip.append(world.slip_speed)
     write(closed)
@@ -271,4 +293,6 @@ def simulate_trial(
         closing_force_estimate_n=float(estimate_n),
         wrench_estimate=np.asarray(rec["we"], np.float64).reshape(-1, 6),
         protocol=protocol,
+        layer_removed_at_s=removed_at,
+        layers_after=world.layers if removed_at is not None else None,
     )

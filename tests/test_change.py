@@ -1,0 +1,137 @@
+"""Change detection: a sheet pulled out of the stack mid-rub is noticed from the motors within 1 s, a stack
+left alone raises no alarm, and the streaming detector agrees with the batch statistic the benchmark uses."""
+
+import numpy as np
+import pytest
+
+from lerobot_densetact.constants import (
+    CURRENT_FEATURES,
+    FLOW_SHAPE,
+    POSITION_FEATURES,
+    TACTILE_SENSORS,
+    WRENCH_FEATURES,
+)
+from lerobot_densetact.detector import ChangeDetector, LayerDetector
+from lerobot_densetact.detector.change import SQUEEZE_CHANNELS, change_statistic
+from lerobot_densetact.errors import DenseTactError
+from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
+from lerobot_densetact.protocol import PAPER
+from lerobot_densetact.sim.trial import simulate_trial
+
+MOTORS = list(SQUEEZE_CHANNELS)
+RUB, RELEASE = PAPER.phase_starts["rub"], PAPER.phase_starts["release"]
+REMOVE_AT_S = 17.05  # 8.55 s into the paper's 16 s rub, inside the part the detector watches
+
+
+def channels(trial) -> dict[str, np.ndarray]:
+    """The trial's motor channels as the gripper reports them (degrees, mA, the wrench estimate)."""
+    out = {n: np.degrees(trial.joint_pos[:, i]) for i, n in enumerate(POSITION_FEATURES)}
+    out.update({n: trial.current[:, i] for i, n in enumerate(CURRENT_FEATURES)})
+    out.update({n: trial.wrench_estimate[:, i] for i, n in enumerate(WRENCH_FEATURES)})
+    return out
+
+
+@pytest.fixture(scope="module")
+def trials():
+    """Two cloth stacks, each rubbed as it is and with a sheet pulled out (physics only, no images)."""
+    out = {}
+    for layers in (1, 2):
+        for remove in (None, REMOVE_AT_S):
+            out[layers, remove] = simulate_trial("cloth", layers, 7, render=False, remove_layer_at_s=remove)
+    return out
+
+
+def stream(detector: ChangeDetector, trial) -> list:
+    ch = channels(trial)
+    return [detector.update(np.array([ch[n][t] for n in detector.names])) for t in range(len(trial))]
+
+
+def test_a_sheet_pulled_out_is_seen_within_a_second_and_an_unchanged_stack_is_not(trials):
+    for layers in (1, 2):
+        changed, same = trials[layers, REMOVE_AT_S], trials[layers, None]
+        assert changed.layers_after == layers - 1 and same.layers_after is None
+        assert changed.layer_removed_at_s == pytest.approx(REMOVE_AT_S)
+
+        detector = ChangeDetector(MOTORS)
+        seen = stream(detector, changed)
+        change = seen[-1]
+        assert change is not None, f"{layers}->{layers - 1}: no change seen"
+        at_s = changed.t[change.frame]
+        assert REMOVE_AT_S <= at_s < REMOVE_AT_S + 1.0, f"{layers}->{layers - 1} seen at {at_s} s"
+        assert all(c is None for c, t in zip(seen, changed.t, strict=True) if t < REMOVE_AT_S)
+
+        detector.reset()
+        assert all(c is None for c in stream(detector, same)), f"false alarm on {layers} layer(s), unchanged"
+
+
+def test_the_streaming_statistic_is_the_batch_one(trials):
+    trial = trials[2, REMOVE_AT_S]
+    detector = ChangeDetector(MOTORS)
+    ch = channels(trial)
+    values = np.stack([ch[n] for n in MOTORS], axis=1)
+    streamed = []
+    for row in values:
+        detector.update(row)
+        streamed.append(detector.statistic)
+    batch = change_statistic(values, detector.period_frames, detector.quanta)
+    defined = ~np.isnan(batch)
+    assert defined.sum() > 150
+    np.testing.assert_allclose(np.array(streamed)[defined], batch[defined], rtol=1e-9)
+
+
+def test_only_the_rub_after_one_period_is_watched():
+    detector = ChangeDetector(list(CURRENT_FEATURES))
+    assert RUB + PAPER.rub_period_s < detector.first_frame / 10 < RELEASE
+    assert detector.last_frame / 10 == pytest.approx(RELEASE)
+    # A huge jump before the detector is armed (the closing) is no change of the stack.
+    for t in range(detector.first_frame):
+        detector.update(np.full(4, 0.0 if t < 60 else 300.0))
+    assert detector.change is None
+
+
+def test_missed_frames_leave_holes_not_false_alarms(trials):
+    trial = trials[2, None]
+    ch = channels(trial)
+    detector = ChangeDetector(MOTORS)
+    t = 0
+    while t < len(trial):
+        skip = 2 if t % 37 == 36 else 0  # now and then two frames are lost before this one
+        t += skip
+        if t >= len(trial):
+            break
+        detector.update(np.array([ch[n][t] for n in MOTORS]), steps=1 + skip)
+        t += 1
+    assert detector.change is None
+    assert detector._frames == len(trial)
+
+
+def test_a_removal_outside_the_rub_or_from_nothing_is_refused():
+    with pytest.raises(ValueError, match="outside the rub"):
+        simulate_trial("cloth", 2, 0, render=False, remove_layer_at_s=RUB - 1.0)
+    with pytest.raises(ValueError, match="layers=0"):
+        simulate_trial("cloth", 0, 0, render=False, remove_layer_at_s=RUB + 6.0)
+    with pytest.raises(ValueError, match="motor channel"):
+        ChangeDetector([])
+
+
+def test_the_layer_detector_reports_the_change_and_unsettles(small_checkpoint, trials):
+    policy, pre = load_policy(small_checkpoint)
+    detector = LayerDetector(policy, pre)
+    trial = trials[2, REMOVE_AT_S]
+    ch = channels(trial)
+    flows = {s: np.zeros(FLOW_SHAPE, np.float32) for s in TACTILE_SENSORS}
+    by_name = {**ch, **{n: np.full(len(trial), 0.1) for n in detector.state_names if n not in ch}}
+    estimates = []
+    for t in range(len(trial)):
+        state = np.array([by_name[n][t] for n in detector.state_names], np.float32)
+        estimates.append(detector.update_flow(flows, state, motors={n: ch[n][t] for n in ch}))
+    first = next(i for i, e in enumerate(estimates) if e.changed)
+    assert REMOVE_AT_S <= trial.t[first] < REMOVE_AT_S + 1.0
+    assert estimates[first].changed_at == first
+    assert all(e.changed and not e.settled for e in estimates[first:])
+    assert not any(e.changed for e in estimates[:first])
+
+    detector.reset()
+    assert not detector.update_flow(flows, state, motors={n: ch[n][0] for n in ch}).changed
+    with pytest.raises(DenseTactError, match="first frame had"):
+        detector.update_flow(flows, state, motors={n: ch[n][1] for n in CURRENT_FEATURES})
