@@ -4,6 +4,7 @@ left alone raises no alarm, and the streaming detector agrees with the batch sta
 import numpy as np
 import pytest
 
+from lerobot_densetact.cameras.densetact import DenseTactCameraConfig
 from lerobot_densetact.constants import (
     CURRENT_FEATURES,
     FLOW_SHAPE,
@@ -16,7 +17,13 @@ from lerobot_densetact.detector.change import SQUEEZE_CHANNELS, change_statistic
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
 from lerobot_densetact.protocol import PAPER
+from lerobot_densetact.robots.densetact_gripper import (
+    DenseTactGripper,
+    DenseTactGripperConfig,
+    DenseTactSimConfig,
+)
 from lerobot_densetact.sim.trial import simulate_trial
+from lerobot_densetact.teleoperators.rubbing import DenseTactRub, DenseTactRubConfig
 
 MOTORS = list(SQUEEZE_CHANNELS)
 RUB, RELEASE = PAPER.phase_starts["rub"], PAPER.phase_starts["release"]
@@ -135,3 +142,43 @@ def test_the_layer_detector_reports_the_change_and_unsettles(small_checkpoint, t
     assert not detector.update_flow(flows, state, motors={n: ch[n][0] for n in ch}).changed
     with pytest.raises(DenseTactError, match="first frame had"):
         detector.update_flow(flows, state, motors={n: ch[n][1] for n in CURRENT_FEATURES})
+
+
+@pytest.mark.parametrize("remove_at_s", [REMOVE_AT_S, None])
+def test_a_sheet_pulled_out_under_the_real_gripper_is_seen(tmp_path, remove_at_s):
+    """The whole robot stack in lockstep (driver, virtual bus, cameras), `--robot.sim.remove_layer_at_s`
+    pulling a sheet out mid-rub, the change detector fed what get_observation() returns; the same trial
+    without it raises no alarm."""
+    camera = {"width": 64, "height": 48, "fps": 10}
+    config = DenseTactGripperConfig(
+        port="sim",
+        calibration_dir=tmp_path,
+        tactile_left=DenseTactCameraConfig(**camera),
+        tactile_right=DenseTactCameraConfig(**camera),
+        sim=DenseTactSimConfig(
+            lockstep=True, material="paper", layers=2, seed=0, remove_layer_at_s=remove_at_s
+        ),
+    )
+    robot = DenseTactGripper(config)
+    robot.connect()
+    detector = ChangeDetector(list(SQUEEZE_CHANNELS))
+    try:
+        teleop = DenseTactRub(DenseTactRubConfig())
+        teleop.clock = robot.sim.now
+        teleop.start_trial()
+        times = []
+        for _ in range(round(teleop.protocol.trial_s * 10)):
+            times.append(robot.sim.world.time_s)
+            observation = robot.get_observation()
+            detector.update(np.array([observation[n] for n in SQUEEZE_CHANNELS]))
+            robot.send_action(teleop.get_action())
+            robot.sim.advance(0.1)
+        assert robot.sim.removed == (remove_at_s is not None)
+        assert robot.sim.world.layers == (1 if remove_at_s is not None else 2)
+    finally:
+        robot.disconnect()
+    if remove_at_s is None:
+        assert detector.change is None, f"false alarm at {times[detector.change.frame]} s"
+        return
+    assert detector.change is not None, "the sheet pulled out was not seen"
+    assert REMOVE_AT_S <= times[detector.change.frame] < REMOVE_AT_S + 1.0

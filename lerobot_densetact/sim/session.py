@@ -61,6 +61,7 @@ class SimSession:
         fault: str | None = None,
         fault_episode: int = 0,
         fault_at_s: float = 2.0,
+        remove_layer_at_s: float | None = None,
     ):
         faults.check_fault(fault)
         leave_realtime_scheduling()  # before the bus and physics threads start: they inherit it
@@ -78,6 +79,8 @@ class SimSession:
         # The staged fault (`faults.FAULTS`) and whether it has struck.
         self.fault, self.fault_episode, self.fault_at_s = fault, fault_episode, fault_at_s
         self.struck: str | None = None
+        # A sheet pulled out this far into every trial, and whether it has been in this one.
+        self.remove_layer_at_s, self.removed = remove_layer_at_s, False
         self.world = World(material, layers, seed, width=width, height=height, physics_hz=physics_hz)
         self.bus = VirtualDynamixelBus(self.world.motors, before_access=self.sync, lock=self.lock)
         # Physics runs here, not in the bus thread, so that a packet is answered within the driver's timeout
@@ -124,6 +127,14 @@ class SimSession:
             if lag > _EPS:
                 self.world.step(lag)
             if (
+                self.remove_layer_at_s is not None
+                and not self.removed
+                and self.world.time_s >= self.remove_layer_at_s
+                and self.world.layers > 0
+            ):
+                self.world.remove_layer()
+                self.removed = True
+            if (
                 self.fault is not None
                 and self.struck is None
                 and self.episode == self.fault_episode
@@ -169,6 +180,7 @@ class SimSession:
                 material, layers, seed, width=self.width, height=self.height, physics_hz=self.physics_hz
             )
             self._world_t0 = self.now()
+            self.removed = False
             for device, before, after in zip(self.bus.devices, old.motors, self.world.motors, strict=True):
                 for name in _COPIED_SETTINGS:
                     setattr(after, name, getattr(before, name))

@@ -123,4 +123,5 @@ def make_backend(config: DenseTactGripperConfig) -> GripperBackend:
         fault=config.sim.fault,
         fault_episode=config.sim.fault_episode,
         fault_at_s=config.sim.fault_at_s,
+        remove_layer_at_s=config.sim.remove_layer_at_s,
     )

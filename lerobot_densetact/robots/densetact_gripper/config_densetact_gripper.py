@@ -31,11 +31,19 @@ class DenseTactSimConfig:
     fault: str | None = None
     fault_episode: int = 0
     fault_at_s: float = 2.0
+    # Pull one sheet out of the stack this many seconds into every trial (the paper's rub runs from 8.5 s
+    # to 24.5 s), to watch the detector notice (`LayerEstimate.changed`). The episode's label stays the count
+    # it started with.
+    remove_layer_at_s: float | None = None
 
     def __post_init__(self) -> None:
         from lerobot_densetact.sim.faults import check_fault
 
         check_fault(self.fault)
+        if self.remove_layer_at_s is not None and self.layers == 0:
+            raise ValueError(
+                "--robot.sim.remove_layer_at_s needs a layer to remove: set --robot.sim.layers >= 1."
+            )
 
 
 @RobotConfig.register_subclass("densetact_gripper")
