@@ -63,7 +63,7 @@ from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.data.reader import EpisodeReader
 from lerobot_densetact.data.split import DEFAULT_SPLIT_SEED, SPLIT_PATH, load_split, make_split
 from lerobot_densetact.eval.baseline import fit_static_grasp_knn, rub_start, static_grasp_features
-from lerobot_densetact.eval.metrics import confusion, pair_accuracy, wilson_interval
+from lerobot_densetact.eval.metrics import PAIRS, confusion, pair_accuracy, wilson_interval
 from lerobot_densetact.eval.predict import window
 from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig
 from lerobot_densetact.policies.layer_classifier.modeling_layer_classifier import replace_state_stats
@@ -73,7 +73,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # The affordable window: the paper's 200 frames, every 8th (25 tokens). See docs/classifier.md.
 WINDOW = {"n_frames": 25, "frame_stride": 8}
-PAIRS = ((0, 1), (1, 2), (2, 3))
 DECISION_TIMES_S = (2.0, 4.0, 8.0, 12.0, 16.0)
 
 

@@ -52,3 +52,20 @@ def test_pair_accuracy_argmax_over_the_two_classes_only():
 
 def test_pair_accuracy_without_trials_of_the_pair():
     assert pair_accuracy(np.array([0, 0]), np.eye(4)[[0, 0]], (2, 3)) == (0.0, 0)
+
+
+def test_metrics_give_the_interval_and_each_neighbouring_pair():
+    labels = np.array([0, 0, 1, 1, 2, 2, 3, 3])
+    probs = np.full((8, 4), 0.1)
+    probs[[0, 1, 2, 4, 5, 6], [0, 0, 0, 2, 2, 3]] = 0.7  # trial 3 (1 layer) is all ties
+    probs[7, 2] = 0.7
+    preds = probs.argmax(axis=1)
+    out = metrics(labels, preds, probs)
+    assert out["n_correct"] == 5 and out["accuracy_interval"] == wilson_interval(5, 8)
+    pairs = out["pair_accuracy"]
+    assert list(pairs) == ["0v1", "1v2", "2v3"]
+    assert (pairs["0v1"]["correct"], pairs["0v1"]["n"]) == (2.5, 4)  # 0, 0 right; 1 called 0; a tie
+    # 1v2: the two 1-layer trials are ties (0.5 each), both 2-layer trials right; 2v3: one 3 called 2.
+    assert (pairs["1v2"]["correct"], pairs["2v3"]["correct"]) == (3.0, 3.0)
+    assert pairs["2v3"]["interval"] == wilson_interval(3, 4)
+    assert "pair_accuracy" not in metrics(labels, preds)

@@ -217,11 +217,27 @@ def _table(results: dict, timings: dict, model: Path, eval_dir: Path) -> str:
     def pct(value) -> str:
         return "  n/a" if value is None else f"{100 * value:5.1f}%"
 
+    def interval(scores: dict) -> str:
+        if "accuracy_interval" not in scores:
+            return ""
+        lo, hi = scores["accuracy_interval"]
+        return f"[{100 * lo:.0f}, {100 * hi:.0f}]"
+
+    def pair(scores: dict, key: str) -> str:
+        p = scores.get("pair_accuracy", {}).get(key)
+        if not p or not p["n"]:
+            return "  n/a"
+        return f"{p['correct']:g}/{p['n']} {pct(p['accuracy']).strip()}"
+
     baseline = results.get("baseline", {})
     rows = [
         ("", "layer classifier", "static-grasp kNN"),
         ("test accuracy", pct(results["accuracy"]), pct(baseline.get("accuracy"))),
+        ("  95% interval", interval(results), interval(baseline)),
     ]
+    for key in results.get("pair_accuracy", {}):
+        a, b = key.split("v")
+        rows.append((f"  {a} vs {b} layers", pair(results, key), pair(baseline, key)))
     for k in sorted(results["per_class_accuracy"], key=int):
         rows.append(
             (
@@ -232,7 +248,10 @@ def _table(results: dict, timings: dict, model: Path, eval_dir: Path) -> str:
         )
     lines = ["", "=== results"]
     lines += [f"{a:<16}{b:>18}{c:>20}" for a, b, c in rows]
-    lines.append(f"test episodes: {results['n_episodes']} ({results['n_correct']} right); chance is 25%")
+    lines.append(
+        f"test episodes: {results['n_episodes']} ({results['n_correct']} right); chance is 25% (50% for a pair). "
+        "A pair row: the trials of those two counts, each right when the true one is the likelier of the two."
+    )
     lines.append("time: " + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in timings.items()))
     lines.append(f"model:   {model}")
     lines.append(f"figures: {eval_dir} ({', '.join(results.get('figures', {}).values())})")

@@ -167,7 +167,7 @@ def evaluate(cfg: EvaluateConfig) -> dict:
         "labels": labels,
         "predictions": preds,
         "probabilities": probs_all,
-        **metrics(labels_np, preds_np),
+        **metrics(labels_np, preds_np, np.asarray(probs_all)),
     }
     plot_confusion(
         results["confusion_matrix"],
@@ -188,7 +188,9 @@ def evaluate(cfg: EvaluateConfig) -> dict:
                 train_x.append(static_grasp_features(reader.episode(ep)[OBS_STATE], names, cfg.grasp_frames))
                 train_y.append(layers)
         baseline = static_grasp_baseline(train_x, train_y, test_grasp, cfg.knn_k, cfg.grasp_frames)
-        baseline.update(metrics(labels_np, np.asarray(baseline["predictions"])))
+        baseline.update(
+            metrics(labels_np, np.asarray(baseline["predictions"]), np.asarray(baseline["probabilities"]))
+        )
         plot_confusion(
             baseline["confusion_matrix"],
             f"Static-grasp kNN: test accuracy {baseline['accuracy']:.3f}",

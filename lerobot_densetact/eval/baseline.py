@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lerobot_densetact.constants import POSITION_FEATURES, WRENCH_FEATURES
+from lerobot_densetact.constants import NUM_CLASSES, POSITION_FEATURES, WRENCH_FEATURES
 
 DISTAL = ("left_distal.pos", "right_distal.pos")
 PROXIMAL = ("left_proximal.pos", "right_proximal.pos")
@@ -55,7 +55,11 @@ def static_grasp_baseline(
 ) -> dict:
     """Fit the kNN on the training episodes' static-grasp features and predict the test episodes."""
     knn, k = fit_static_grasp_knn(np.asarray(train_x), np.asarray(train_y), k)
+    votes = knn.predict_proba(np.asarray(test_x))
+    probabilities = np.zeros((len(votes), NUM_CLASSES))
+    probabilities[:, knn.classes_.astype(int)] = votes  # a class absent from training gets no votes
     return {
         "method": f"kNN (k={k}) on joints + wrench averaged over the {grasp_frames} frames before the rub",
         "predictions": knn.predict(np.asarray(test_x)).tolist(),
+        "probabilities": probabilities.tolist(),
     }

@@ -12,7 +12,6 @@ logger = logging.getLogger(__name__)
 def write_results_beside_checkpoint(policy, path: Path, results: dict) -> None:
     """``test_results.json`` beside the weights, and the model card rewritten with the test accuracy and its
     95% Wilson interval (stored, so that the card and a reader of the JSON quote the same one)."""
-    from lerobot_densetact.eval.metrics import wilson_interval
     from lerobot_densetact.policies.layer_classifier.model_card import RESULTS_FILE, write_model_card
 
     keep = (
@@ -22,11 +21,11 @@ def write_results_beside_checkpoint(policy, path: Path, results: dict) -> None:
         "accuracy",
         "n_correct",
         "n_episodes",
+        "accuracy_interval",
         "per_class_accuracy",
         "confusion_matrix",
     )
     summary = {k: results[k] for k in keep}
-    summary["accuracy_interval"] = wilson_interval(results["n_correct"], results["n_episodes"])
     if "baseline" in results:
         summary["baseline_accuracy"] = results["baseline"]["accuracy"]
     try:

@@ -1,4 +1,4 @@
-"""Accuracy, per-class accuracy and the confusion matrix over episodes."""
+"""Accuracy with its interval, per class, per neighbouring pair, and the confusion matrix over episodes."""
 
 from __future__ import annotations
 
@@ -6,19 +6,38 @@ import numpy as np
 
 from lerobot_densetact.constants import NUM_CLASSES
 
+# The neighbouring counts, the decisions a user of the count cares about (one sheet more or less).
+PAIRS: tuple[tuple[int, int], ...] = ((0, 1), (1, 2), (2, 3))
 
-def metrics(labels: np.ndarray, preds: np.ndarray) -> dict:
+
+def metrics(labels: np.ndarray, preds: np.ndarray, probs: np.ndarray | None = None) -> dict:
+    """Accuracy with its 95% Wilson interval, per class, the confusion matrix and, given the (N, C)
+    probabilities, the accuracy of each neighbouring pair (:func:`pair_accuracy`) with its interval."""
     from sklearn.metrics import confusion_matrix
 
+    labels, preds = np.asarray(labels), np.asarray(preds)
     cm = confusion_matrix(labels, preds, labels=list(range(NUM_CLASSES)))
     per_class = {str(k): (float(cm[k, k] / cm[k].sum()) if cm[k].sum() else None) for k in range(NUM_CLASSES)}
-    return {
+    correct = int((labels == preds).sum())
+    out = {
         "accuracy": float((labels == preds).mean()) if len(labels) else float("nan"),
-        "n_correct": int((labels == preds).sum()),
+        "accuracy_interval": wilson_interval(correct, len(labels)),
+        "n_correct": correct,
         "n_episodes": int(len(labels)),
         "per_class_accuracy": per_class,
         "confusion_matrix": cm.tolist(),
     }
+    if probs is not None and len(labels):
+        out["pair_accuracy"] = {}
+        for a, b in PAIRS:
+            right, n = pair_accuracy(labels, probs, (a, b))
+            out["pair_accuracy"][f"{a}v{b}"] = {
+                "correct": right,
+                "n": n,
+                "accuracy": right / n if n else None,
+                "interval": wilson_interval(right, n),
+            }
+    return out
 
 
 def wilson_interval(correct: float, n: int, z: float = 1.959964) -> tuple[float, float]:
