@@ -13,7 +13,12 @@ from lerobot_densetact.constants import (
     WRENCH_FEATURES,
 )
 from lerobot_densetact.detector import ChangeDetector, LayerDetector
-from lerobot_densetact.detector.change import SQUEEZE_CHANNELS, change_statistic
+from lerobot_densetact.detector.change import (
+    SQUEEZE_CHANNELS,
+    calibrate_frame_change,
+    change_statistic,
+    frame_distances,
+)
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
 from lerobot_densetact.protocol import PAPER
@@ -62,7 +67,7 @@ def test_a_sheet_pulled_out_is_seen_within_a_second_and_an_unchanged_stack_is_no
         detector = ChangeDetector(MOTORS)
         seen = stream(detector, changed)
         change = seen[-1]
-        assert change is not None, f"{layers}->{layers - 1}: no change seen"
+        assert change is not None and change.by == "joints", f"{layers}->{layers - 1}: no change seen"
         at_s = changed.t[change.frame]
         assert REMOVE_AT_S <= at_s < REMOVE_AT_S + 1.0, f"{layers}->{layers - 1} seen at {at_s} s"
         assert all(c is None for c, t in zip(seen, changed.t, strict=True) if t < REMOVE_AT_S)
@@ -112,13 +117,63 @@ def test_missed_frames_leave_holes_not_false_alarms(trials):
     assert detector._frames == len(trial)
 
 
+def test_a_material_without_a_calibration_is_refused():
+    with pytest.raises(ValueError, match="No change calibration for 'felt'.*ChangeCalibration"):
+        ChangeDetector(list(SQUEEZE_CHANNELS), material="felt")
+
+
 def test_a_removal_outside_the_rub_or_from_nothing_is_refused():
     with pytest.raises(ValueError, match="outside the rub"):
         simulate_trial("cloth", 2, 0, render=False, remove_layer_at_s=RUB - 1.0)
     with pytest.raises(ValueError, match="layers=0"):
         simulate_trial("cloth", 0, 0, render=False, remove_layer_at_s=RUB + 6.0)
-    with pytest.raises(ValueError, match="motor channel"):
-        ChangeDetector([])
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """A three-sheet cloth stack, rubbed as it is and with one sheet pulled out, with its tactile frames at
+    the size the frame distance was calibrated on (bench_change.py)."""
+    return {
+        remove: simulate_trial("cloth", 3, 11, width=128, height=96, remove_layer_at_s=remove)
+        for remove in (None, REMOVE_AT_S)
+    }
+
+
+def test_the_tactile_frames_see_a_sheet_pulled_out_where_the_joints_barely_move(rendered):
+    """3 -> 2 sheets is the hardest change for the joints (1 or 2 encoder ticks); the frames see it."""
+    changed, same = rendered[REMOVE_AT_S], rendered[None]
+    frames_only = ChangeDetector([])
+    for t in range(len(changed)):
+        frames_only.update(None, {"left": changed.image_left[t], "right": changed.image_right[t]})
+    change = frames_only.change
+    assert change is not None and change.by == "tactile images"
+    assert REMOVE_AT_S <= changed.t[change.frame] < REMOVE_AT_S + 1.0
+    frames_only.reset()
+    scores = []
+    for t in range(len(same)):
+        frames_only.update(None, {"left": same.image_left[t], "right": same.image_right[t]})
+        scores.append(frames_only.frame_statistic)
+    assert frames_only.change is None, f"false alarm, score {np.nanmax(scores):.2f}"
+    # The streamed score is the batch distance the benchmark calibrates on.
+    batch = np.fmax(
+        frame_distances(same.image_left, frames_only.period_frames),
+        frame_distances(same.image_right, frames_only.period_frames),
+    )
+    batch = (batch - frames_only.frame_centre) / frames_only.frame_spread
+    defined = ~np.isnan(batch)
+    np.testing.assert_allclose(np.array(scores)[defined], batch[defined], rtol=1e-5)
+
+
+def test_frame_calibration_is_the_unchanged_trials_largest_score():
+    rng = np.random.default_rng(0)
+    distances = [rng.normal(1.0, 0.2, 100) for _ in range(4)]
+    masks = [np.arange(100) >= 50 for _ in distances]
+    centre, spread, threshold = calibrate_frame_change(distances, masks)
+    armed = np.concatenate([d[50:] for d in distances])
+    assert centre == pytest.approx(np.median(armed)) and spread == pytest.approx(armed.std())
+    assert threshold == pytest.approx((armed.max() - centre) / spread)
+    with pytest.raises(ValueError, match="No armed frames"):
+        calibrate_frame_change(distances, [np.zeros(100, bool) for _ in distances])
 
 
 def test_the_layer_detector_reports_the_change_and_unsettles(small_checkpoint, trials):
@@ -161,7 +216,7 @@ def test_a_sheet_pulled_out_under_the_real_gripper_is_seen(tmp_path, remove_at_s
     )
     robot = DenseTactGripper(config)
     robot.connect()
-    detector = ChangeDetector(list(SQUEEZE_CHANNELS))
+    detector = ChangeDetector(list(SQUEEZE_CHANNELS), material="paper")
     try:
         teleop = DenseTactRub(DenseTactRubConfig())
         teleop.clock = robot.sim.now

@@ -35,7 +35,7 @@ class ScriptedDetector:
         self.resets += 1
         self.frames = 0
 
-    def update_frames(self, images, state):
+    def update_frames(self, images, state, missed_frames=0, motors=None, intervals_s=None):
         self.frames += 1
         layers = self.answers[min(self.resets - 2, len(self.answers) - 1)]
         probs = np.full(4, 0.1, dtype=np.float32)

@@ -11,8 +11,8 @@ apart, starting at the trial's frame 0 while the trial is younger than a window 
 padding, exactly as at the end of a short episode), then the most recent full window. The estimate at the
 end of the first window is therefore the one ``densetact evaluate`` scores.
 
-Beside the classifier, a :class:`~lerobot_densetact.detector.change.ChangeDetector` watches how far the
-proximal joints have closed on the stack, for the stack changing mid-rub. Once it has, ``LayerEstimate.changed`` says so and the estimate
+Beside the classifier, a :class:`~lerobot_densetact.detector.change.ChangeDetector` watches the tactile
+frames and how far the proximal joints have closed, for the stack changing mid-rub. Once it has, ``LayerEstimate.changed`` says so and the estimate
 no longer counts as settled: its window holds the stack as it was.
 """
 
@@ -89,9 +89,10 @@ class LayerDetector:
         settling: Settling | None = None,
         protocol: TrialProtocol = PAPER,
         fps: float = 10.0,
+        material: str = "cloth",
     ):
         """``protocol`` and ``fps``: the trial the gripper runs (the rub teleoperator's), which places the
-        rub in time for the change detector."""
+        rub in time for the change detector; ``material``: what it grasps, whose calibration that uses."""
         self.policy = policy.eval()
         self.preprocessor = preprocessor
         self.config = policy.config
@@ -118,7 +119,7 @@ class LayerDetector:
         sizes = (flow_info.get("source") or {}).get("frame_size") or {}
         self.frame_sizes = {s: [tuple(x) for x in sizes[s]] for s in self.sensors if sizes.get(s)}
         self._flow = {s: FlowComputer(self.flow_method) for s in self.sensors} if self.flow_method else {}
-        self.protocol, self.fps = protocol, float(fps)
+        self.protocol, self.fps, self.material = protocol, float(fps), material
         # Built at the first frame, from the channels that frame holds (a gripper without a wrench model
         # reports none); from state_names when fed state vectors.
         self.change_detector: ChangeDetector | None = None
@@ -126,7 +127,7 @@ class LayerDetector:
 
     @classmethod
     def from_pretrained(
-        cls, path: str | Path, device: str = "cpu", torch_threads: int | None = 1
+        cls, path: str | Path, device: str = "cpu", torch_threads: int | None = 1, material: str = "cloth"
     ) -> LayerDetector:
         """A detector from a layer_classifier checkpoint folder (``.../pretrained_model``), with the settling
         threshold that ``densetact evaluate`` calibrated beside it, if any.
@@ -140,7 +141,7 @@ class LayerDetector:
             torch.set_num_threads(torch_threads)
 
         policy, pre = load_policy(path, device=device)
-        return cls(policy, pre, Settling.load(path))
+        return cls(policy, pre, Settling.load(path), material=material)
 
     # ---- state ---------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -236,7 +237,7 @@ class LayerDetector:
                     )
         rescaled = self.nominal_interval_s is not None and intervals_s is not None
         return self.update_flow(
-            flows, state, missed_frames, bridged=repeated, motors=motors, rescaled=rescaled
+            flows, state, missed_frames, bridged=repeated, motors=motors, rescaled=rescaled, images=images
         )
 
     def update_flow(
@@ -247,11 +248,12 @@ class LayerDetector:
         bridged: bool = False,
         motors: dict[str, float] | None = None,
         rescaled: bool = False,
+        images: dict[str, np.ndarray] | None = None,
     ) -> LayerEstimate:
         """The estimate after one more frame given its flow (sensor -> (2, 96, 128), as in a prepared
         dataset) instead of its images: for prepared datasets, and the last step of :meth:`update`.
         ``rescaled``: the flow is already per nominal frame interval, so frames missed before it repeat it
-        without sharing its magnitude."""
+        without sharing its magnitude. ``images``: the frames the flow came from, for the change detector."""
         for sensor in self.sensors:
             if sensor not in flows:
                 raise DenseTactError(f"No flow for {sensor}: the model reads {self.sensors}. {PREPARE_HINT}.")
@@ -270,30 +272,41 @@ class LayerDetector:
         token = self._token(per_step, state)
         for _ in range(steps):
             self._tokens.append(token)
-        self._watch(state, motors, steps)
+        self._watch(state, motors, steps, images)
         self._frames += steps
         self._bridged += steps - 1 + int(bridged)
         return self._estimate()
 
-    def _watch(self, state: np.ndarray | None, motors: dict[str, float] | None, steps: int) -> None:
-        """Feed the change detector this frame's squeeze channels (missed frames are holes to it). A trial
-        whose first frame lacks them (a model without state, fed state vectors) is not watched."""
+    def _watch(
+        self,
+        state: np.ndarray | None,
+        motors: dict[str, float] | None,
+        steps: int,
+        images: dict[str, np.ndarray] | None,
+    ) -> None:
+        """Feed the change detector this frame's joints and images (missed frames are holes to it). What
+        it watches is what the trial's first frame held; a trial with neither is not watched."""
         if motors is None and state is not None:
             motors = {
                 n: float(v) for n, v in zip(self.state_names, state, strict=True) if n in SQUEEZE_CHANNELS
             }
-        if self.change_detector is None and self._frames == 0 and motors:
+        if self.change_detector is None and self._frames == 0 and (motors or images):
             names = [n for n in SQUEEZE_CHANNELS if n in motors]
-            self.change_detector = ChangeDetector(names, fps=self.fps, protocol=self.protocol)
+            self.change_detector = ChangeDetector(
+                names, fps=self.fps, protocol=self.protocol, material=self.material
+            )
         if self.change_detector is None:
             return
         absent = [n for n in self.change_detector.names if n not in (motors or {})]
+        if images is not None:
+            images = {s: images[s] for s in self.sensors}
         if absent:
             raise DenseTactError(
                 f"This frame has no {absent}, which the trial's first frame had: the change detector compares "
                 f"each channel with the same one a rub period earlier. Give every frame the same entries."
             )
-        self.change_detector.update(np.array([motors[n] for n in self.change_detector.names]), steps=steps)
+        values = np.array([motors[n] for n in self.change_detector.names]) if motors else None
+        self.change_detector.update(values, images, steps=steps)
 
     def _check_image(self, sensor: str, image: np.ndarray) -> None:
         if image.ndim != 3 or image.shape[2] != 3:
