@@ -13,15 +13,15 @@ one sheet, so a single global scale would tune the threshold to the noisiest sta
 Each channel's spread has a floor of its quantum (an encoder tick, a milliamp), because a saturated current
 repeats exactly and would otherwise divide by zero.
 
-The default channels are the proximal joints' positions: how far the fingers have closed on the stack.
+The joint channels are the proximal joints' positions: how far the fingers have closed on the stack.
 They are all that ``lerobot-rollout`` gives a policy of this gripper, and on the development trials of
 ``benchmarks/bench_change.py`` adding the proximal currents, the normal force or every joint with the whole
-wrench did not do better (cloth: 33 of 45 changes seen against 33, 32 and 34; paper: 41 against 38, 38
-and 38). The current sits at its 350 mA limit for much of the grasp, so a thinner stack changes it
-little; the distal joints and the shear carry the rub itself, and a slip at a reversal that differs from
-the period before raised the calibration's largest statistic from 6 to 14. The changes it misses are
-those that moved the proximal joints by 1 or 2 encoder ticks (0.09 to 0.18 degrees) against the period
-before: the XL330's resolution, not noise, is the limit there. ``benchmarks/results/change*.md``.
+wrench did not do better (cloth: 42 of 45 changes seen, against 33, 33 and 42 with 12 false alarms in 60;
+paper: 41, against 38, 38 and 38). The current sits at its 350 mA limit for much of the grasp, so a
+thinner stack changes it little; the distal joints and the shear carry the rub itself, and a slip at a
+reversal that differs from the period before raised the calibration's largest statistic from 6 to 14.
+The changes the joints miss are those that moved the proximal joints by 1 or 2 encoder ticks (0.09 to
+0.18 degrees) against the period before: the XL330's resolution, not noise, is the limit there.
 
 The tactile images see more. Pulling a sheet out lets the gels' shear relax and the contact re-form, so
 the frame differs from the one a period earlier far beyond what the rub's own repetition leaves: on
