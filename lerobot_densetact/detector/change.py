@@ -1,41 +1,34 @@
 """Noticing that the stack changed mid-rub (a sheet pulled out, the paper's future work).
 
-The rub is periodic: with the stack unchanged, each joint's position and current (and the wrench, where
-the gripper has an estimator) repeat one rub period later, up to noise and slow drift. Pulling a sheet out
-thins the stack, so the current-limited proximal joints close a little further from that frame on
-(``World.remove_layer``). So the statistic is each channel's residual against one period earlier, compared with that residual's own
-spread over the last second: how unusual this frame's departure from periodicity is, per channel, in the
-channel's own units of noise. The largest over the channels, past a threshold calibrated on trials without
-a change, is a change.
+The rub is periodic: with the stack unchanged, each tactile frame and each joint repeat one rub period
+later, up to noise and slow drift. Pulling a sheet out breaks that (``World.remove_layer``): the gels'
+shear relaxes and the contact re-forms, and the current-limited proximal joints close a little further.
+So both inputs are compared with themselves one period earlier.
 
-Self-normalising per trial matters: the residuals of a thick stack are several times larger than those of
-one sheet, so a single global scale would tune the threshold to the noisiest stacks and miss the thinnest.
-Each channel's spread has a floor of its quantum (an encoder tick, a milliamp), because a saturated current
-repeats exactly and would otherwise divide by zero.
+**Frames** (the default, whenever the detector is given them). The frame distance is the mean absolute
+difference of 64x48 grey frames, the larger of the two sensors', scored against the distance's centre and
+spread on unchanged trials. On simulated cloth it rose to 2 to 40 spreads above the centre after a
+removal, where unchanged cloth trials stayed under 1.4 (a first look at 24 of them). That distance depends
+on the camera, its resolution and its lighting, so its centre, spread and threshold are calibrated on
+unchanged trials of one material (:class:`ChangeCalibration`, :func:`calibrate_frame_change`); the defaults
+are the simulated sensor's. On the development trials of ``benchmarks/bench_change.py``, adding the joints'
+alarms to the frames' saw one change more on paper and one fewer on cloth, and raised two false alarms in
+120 unchanged trials where the frames raised none, so given frames the detector judges by them alone.
 
-The joint channels are the proximal joints' positions: how far the fingers have closed on the stack.
-They are all that ``lerobot-rollout`` gives a policy of this gripper, and on the development trials of
-``benchmarks/bench_change.py`` adding the proximal currents, the normal force or every joint with the whole
-wrench did not do better (cloth: 42 of 45 changes seen, against 33, 33 and 42 with 12 false alarms in 60;
-paper: 41, against 38, 38 and 38). The current sits at its 350 mA limit for much of the grasp, so a
-thinner stack changes it little; the distal joints and the shear carry the rub itself, and a slip at a
-reversal that differs from the period before raised the calibration's largest statistic from 6 to 14.
-The changes the joints miss are those that moved the proximal joints by 1 or 2 encoder ticks (0.09 to
-0.18 degrees) against the period before: the XL330's resolution, not noise, is the limit there.
+**Joints** (without frames, e.g. state vectors from a prepared dataset): the proximal joints' positions,
+how far the fingers have closed on the stack. Each residual against one period earlier is scored against
+its own spread over the last second, in the channel's own units of noise, with a floor of its quantum (an
+encoder tick), and the largest over the channels is compared with a threshold calibrated on unchanged
+trials. Self-normalising matters here: a thick stack's residuals are several times a single sheet's. On the
+development trials, adding the proximal currents, the normal force or every joint with the whole wrench did
+not do better (cloth: 42 of 45 changes seen, against 33, 33 and 42 with 12 false alarms in 60; paper: 41,
+against 38, 38 and 38): the current sits at its 350 mA limit for much of the grasp, and the distal joints
+and the shear carry the rub itself, whose slips at a reversal differ from period to period. The changes the
+joints miss moved the proximal joints by 1 or 2 encoder ticks (0.09 to 0.18 degrees) against the period
+before: the XL330's resolution is the limit there.
 
-The tactile images see more. Pulling a sheet out lets the gels' shear relax and the contact re-form, so
-the frame differs from the one a period earlier far beyond what the rub's own repetition leaves: on
-simulated cloth the frame distance (mean absolute difference of 64x48 grey frames) rose to 2 to 40 of its
-unchanged spreads above the unchanged median, where unchanged cloth trials stayed under 1.4 (a first look
-at 24 of them). That distance is not self-normalising (it depends on the camera, its resolution and its
-lighting), so its centre, spread and threshold are calibrated on unchanged trials of one material
-(:class:`ChangeCalibration`, :func:`calibrate_frame_change`); the defaults are the simulated sensor's.
-Given frames, the detector judges by them alone: on the development trials, adding the joints' alarms
-saw one change more on paper and one fewer on cloth, and raised two false alarms in 120 unchanged trials
-where the frames raised none. Without frames (state vectors from a prepared dataset) it judges by the
-joints.
-
-Plain numpy and OpenCV: it knows nothing of LeRobot; :class:`~lerobot_densetact.detector.LayerDetector` feeds it.
+Plain numpy and OpenCV: it knows nothing of LeRobot; :class:`~lerobot_densetact.detector.LayerDetector`
+feeds it.
 """
 
 from __future__ import annotations
@@ -49,7 +42,7 @@ import numpy as np
 
 from lerobot_densetact.protocol import PAPER, TrialProtocol
 
-# The default channels (see above), by the gripper's observation names.
+# The joint channels (see above), by the gripper's observation names.
 SQUEEZE_CHANNELS: tuple[str, ...] = ("left_proximal.pos", "right_proximal.pos")
 
 # XL330 units (ROBOTIS e-Manual): Present_Current in 1 mA steps, 4096 encoder ticks per turn.
