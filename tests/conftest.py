@@ -4,11 +4,26 @@ Building them takes most of the time of the tests that use them (``small_checkpo
 ``lerobot-train``), hence session scope.
 """
 
+import os
 import subprocess
 from pathlib import Path
 
 import pytest
 from fixtures.prepared import FixtureSpec, lerobot_train_command, make_prepared_dataset
+
+
+@pytest.fixture(autouse=True)
+def ordinary_scheduling():
+    """Put the test process back on ordinary scheduling after a test that encoded video.
+
+    SVT-AV1 moves the thread that opens an encoder to SCHED_FIFO at top priority where it may (as root).
+    The pytest process would then keep a core to itself for the rest of the session, and the subprocesses
+    it starts (lerobot-record, lerobot-train) would inherit the policy: on 2 cores the simulated gripper's
+    other threads and processes starve, and the timing tests measure the starvation.
+    """
+    yield
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 @pytest.fixture(scope="session")
