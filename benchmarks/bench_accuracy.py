@@ -101,6 +101,9 @@ RUNS = {
         Run("naive_cnn", "no transformer (mean of per-frame features)", {"head": "none"}),
         Run("resnet18", "ResNet-18 backbone", {"flow_backbone": "resnet18"}),
         Run("paper_recipe", "default model, paper recipe (Adam 5e-5, resets, batch 2)", recipe="paper", batch_size=2),
+        Run("fast_lr1e-3", "default model, AdamW at lr 1e-3 (batch 8; the fast recipe's rate before this benchmark set it)", {"optimizer_lr": 1e-3}),
+        Run("fast_lr3e-4", "default model, AdamW at lr 3e-4 (batch 8; the default)", {"optimizer_lr": 3e-4}),
+        Run("fast_lr1e-4", "default model, AdamW at lr 1e-4 (batch 8)", {"optimizer_lr": 1e-4}),
     ]
 }  # fmt: skip
 

@@ -34,19 +34,21 @@ class DemoConfig:
     # 10 trials a class: the per-class 70/15/15 split holds 2 a class out for test (8 trials).
     episodes_per_class: int = 10
     seed: int = 0
-    # Tactile image size of the simulated sensors (flow is expressed at 1024x768 whatever this is), and a
-    # flow method that works at that size without upsampling (Farneback on 256x192).
-    width: int = 256
-    height: int = 192
+    # Tactile image size of the simulated sensors (flow is expressed at 1024x768 whatever this is), and the
+    # fastest Farnebäck (on 256x192). The accuracy figures of docs/classifier.md were measured on trials of
+    # this size and flow; at 128x96 a trial records in about half the time it takes at 256x192.
+    width: int = 128
+    height: int = 96
     flow_method: str = "farneback_quarter"
     # Raw frames instead of AV1 video: lossless and, on 2 cores, a minute faster to write and read back.
     # (The video path is what `lerobot-record` takes; tests and benchmarks/bench_flow.py cover it.)
     video: bool = False
     sim_workers: int = 2  # one simulated gripper per core
     # lerobot-train: steps, batch size, and the classifier's window: 25 frames 8 apart, i.e. the paper's
-    # 200-frame (20 s) span at an eighth of its per-frame cost. On 56 simulated cloth trials this window
-    # reached its plateau within 40 steps of 8 (benchmarks/results/accuracy_cloth.md).
-    steps: int = 80
+    # 200-frame (20 s) span at an eighth of its per-frame cost. On 112 simulated cloth training trials the
+    # default recipe (AdamW 3e-4) passed 0.5 validation accuracy by step 40 and peaked at steps 80-140 of 8
+    # (benchmarks/results/accuracy_cloth40s.md).
+    steps: int = 100
     batch_size: int = 8
     n_frames: int = 25
     frame_stride: int = 8

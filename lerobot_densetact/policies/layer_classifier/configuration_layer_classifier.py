@@ -109,10 +109,12 @@ class LayerClassifierConfig(PreTrainedConfig):
     dataset_fingerprint: str | None = None  # data.checks.dataset_fingerprint of the training dataset
     flow_info: str | None = None  # the dataset's meta/flow.json, as JSON text
 
-    # Training recipe: "fast" (AdamW; compared by benchmarks/bench_accuracy.py --runs default,paper_recipe) or "paper" (Adam 5e-5, state reset every 10
-    # epochs, clip 1.0; also pass --batch_size=2).
+    # Training recipe: "fast" (AdamW) or "paper" (Adam 5e-5, state reset every 10 epochs, clip 1.0; also pass
+    # --batch_size=2). The fast recipe's rate was chosen on validation trials by benchmarks/bench_accuracy.py
+    # (docs/classifier.md#recipes): at 1e-3 this post-norm transformer collapsed to one answer on 112
+    # training trials, at 3e-4 it learned.
     recipe: str = "fast"
-    optimizer_lr: float = 1e-3
+    optimizer_lr: float = 3e-4
     optimizer_weight_decay: float = 1e-2
     optimizer_grad_clip_norm: float = 1.0
 
