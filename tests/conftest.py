@@ -4,12 +4,13 @@ Building them takes most of the time of the tests that use them (``small_checkpo
 ``lerobot-train``), hence session scope.
 """
 
-import os
 import subprocess
 from pathlib import Path
 
 import pytest
 from fixtures.prepared import FixtureSpec, lerobot_train_command, make_prepared_dataset
+
+from lerobot_densetact.sim.virtual_dynamixel import leave_realtime_scheduling
 
 
 @pytest.fixture(autouse=True)
@@ -22,8 +23,7 @@ def ordinary_scheduling():
     other threads and processes starve, and the timing tests measure the starvation.
     """
     yield
-    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    leave_realtime_scheduling()
 
 
 @pytest.fixture(scope="session")
