@@ -536,7 +536,11 @@ def main() -> None:
     if not args.data:
         parser.error("--data is required (or --merge)")
     torch.set_num_threads(args.threads)
-    runs = [RUNS[name] for name in args.runs.split(",") if name]
+    names = [name for name in args.runs.split(",") if name]
+    unknown = [name for name in names if name not in RUNS]
+    if unknown:
+        parser.error(f"unknown --runs {unknown}; choose from {list(RUNS)}")
+    runs = [RUNS[name] for name in names]
     if args.state_only and any(needs_flow(r) for r in runs):
         parser.error(
             "--state-only reads no flow: only runs whose inputs are wrench and joints (no_flow, joints_only)"
