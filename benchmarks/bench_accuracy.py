@@ -62,8 +62,13 @@ from lerobot_densetact.constants import NUM_CLASSES
 from lerobot_densetact.data.labels import parse_task
 from lerobot_densetact.data.reader import EpisodeReader
 from lerobot_densetact.data.split import DEFAULT_SPLIT_SEED, SPLIT_PATH, load_split, make_split
-from lerobot_densetact.eval.baseline import fit_static_grasp_knn, rub_start, static_grasp_features
-from lerobot_densetact.eval.metrics import PAIRS, confusion, pair_accuracy, wilson_interval
+from lerobot_densetact.eval.baseline import (
+    fit_static_grasp_knn,
+    pre_contact_features,
+    rub_start,
+    static_grasp_features,
+)
+from lerobot_densetact.eval.metrics import PAIRS, confusion, pair_accuracy, pair_correct, wilson_interval
 from lerobot_densetact.eval.predict import window
 from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig
 from lerobot_densetact.policies.layer_classifier.modeling_layer_classifier import replace_state_stats
@@ -104,8 +109,54 @@ RUNS = {
         Run("fast_lr1e-3", "default model, AdamW at lr 1e-3 (batch 8; the fast recipe's rate before this benchmark set it)", {"optimizer_lr": 1e-3}),
         Run("fast_lr3e-4", "default model, AdamW at lr 3e-4 (batch 8; the default)", {"optimizer_lr": 3e-4}),
         Run("fast_lr1e-4", "default model, AdamW at lr 1e-4 (batch 8)", {"optimizer_lr": 1e-4}),
+        # The paper's ablations (Table I), in the input x backbone x head combinations its reference code's
+        # model variants implement; the ones above cover the rest.
+        Run("s1_cnn_none", "left flow; CNN; no transformer", {"inputs": ["flow_left"], "head": "none"}),
+        Run("s1_cnnbn_none", "left flow; CNN*; no transformer", {"inputs": ["flow_left"], "flow_backbone": "cnn_bn", "head": "none"}),
+        Run("s1_resnet_none", "left flow; ResNet-18; no transformer", {"inputs": ["flow_left"], "flow_backbone": "resnet18", "head": "none"}),
+        Run("s1_cnnbn", "left flow; CNN*; transformer", {"inputs": ["flow_left"], "flow_backbone": "cnn_bn"}),
+        Run("s1_resnet", "left flow; ResNet-18; transformer", {"inputs": ["flow_left"], "flow_backbone": "resnet18"}),
+        Run("s1_angle", "left flow + its angle; CNN; transformer", {"inputs": ["flow_left", "flow_angle_left"]}),
+        Run("s1_wrench", "left flow + wrench; CNN; transformer", {"inputs": ["flow_left", "wrench"]}),
+        Run("s1_wrench_joints", "left flow + wrench + joints; CNN; transformer", {"inputs": ["flow_left", "wrench", "joints"]}),
+        Run("s12_wrench", "flow L+R + wrench; CNN; transformer", {"inputs": ["flow_left", "flow_right", "wrench"]}),
     ]
 }  # fmt: skip
+
+# The paper's Table I on cloth, row by row: (run, inputs, backbone, head). The rows are the variants of the
+# paper's reference code (github.com/armlabstanford/dynamic_cloth_detection, models/), plus two without flow
+# that say what the rub adds to the static information. Table II on paper: models 1 to 3.
+TABLES = {
+    "i": [
+        ("s1_cnn_none", "S1 flow", "CNN", "none"),
+        ("s1_cnnbn_none", "S1 flow", "CNN*", "none"),
+        ("s1_resnet_none", "S1 flow", "ResNet-18", "none"),
+        ("flow_left", "S1 flow", "CNN", "transformer"),
+        ("s1_cnnbn", "S1 flow", "CNN*", "transformer"),
+        ("s1_resnet", "S1 flow", "ResNet-18", "transformer"),
+        ("s1_angle", "S1 flow + S1 angle", "CNN", "transformer"),
+        ("s1_wrench", "S1 flow + wrench", "CNN", "transformer"),
+        ("s1_wrench_joints", "S1 flow + wrench + joints", "CNN", "transformer"),
+        ("flow_only", "S1 + S2 flow", "CNN", "transformer"),
+        ("s12_wrench", "S1 + S2 flow + wrench", "CNN", "transformer"),
+        ("no_wrench", "S1 + S2 flow + joints", "CNN", "transformer"),
+        ("default|fast_lr3e-4", "S1 + S2 flow + wrench + joints", "CNN", "transformer"),
+        ("cnn_bn", "S1 + S2 flow + wrench + joints", "CNN*", "transformer"),
+        ("naive_cnn", "S1 + S2 flow + wrench + joints", "CNN", "none"),
+        ("no_flow", "wrench + joints (no flow)", "-", "transformer"),
+        ("joints_only", "joints (no flow)", "-", "transformer"),
+    ],
+    "ii": [
+        ("default", "1: S1 + S2 flow + wrench + joints", "CNN", "transformer"),
+        ("flow_only", "2: S1 + S2 flow", "CNN", "transformer"),
+        ("no_flow", "3: wrench + joints (no flow)", "-", "transformer"),
+    ],
+}
+# A row's run is the first of its "|"-separated names that was run (fast_lr3e-4 is the default model, under
+# the name its cloth results were written with). The paper's own test accuracy (correct, trials) where this
+# project has it: its best model, the default (DESIGN.md). Its other rows' figures are in its tables, which
+# are not on this machine: not quoted.
+PAPER_FIGURES = {"i": {"default": (55, 56)}, "ii": {"default": (26, 32)}}
 
 
 def needs_flow(run: Run) -> bool:
@@ -149,6 +200,9 @@ class Data:
         self.rub_starts = {e: rub_start(a["observation.state"], self.names) for e, a in self.episodes.items()}
         self.grasp = {
             e: static_grasp_features(a["observation.state"], self.names) for e, a in self.episodes.items()
+        }
+        self.pre_contact = {
+            e: pre_contact_features(a["observation.state"], self.names) for e, a in self.episodes.items()
         }
 
     def resplit(self, seed: int) -> dict:
@@ -210,20 +264,25 @@ def predict(policy, pre, data: Data, episodes: list[int], seconds: float | None 
     return np.concatenate(probs).astype(np.float64)
 
 
-def knn_baseline(data: Data, split: dict, k: int = 5) -> dict:
-    """``densetact evaluate``'s static-grasp baseline, fitted and scored on ``split``."""
+def knn_baseline(
+    data: Data, split: dict, k: int = 5, test_data: Data | None = None, features: str = "grasp"
+) -> dict:
+    """``densetact evaluate``'s static-grasp baseline (``features="grasp"``) or its confound probe
+    (``"pre_contact"``), fitted on ``split``'s training episodes and scored on its test episodes, of
+    ``test_data`` when given."""
+    test_data = test_data or data
     train, test = split["train"], split["test"]
     knn, k = fit_static_grasp_knn(
-        np.stack([data.grasp[e] for e in train]), np.asarray([data.labels[e] for e in train]), k
+        np.stack([getattr(data, features)[e] for e in train]), np.asarray([data.labels[e] for e in train]), k
     )
-    x = np.stack([data.grasp[e] for e in test])
+    x = np.stack([getattr(test_data, features)[e] for e in test])
     probs = np.zeros((len(test), NUM_CLASSES))
     probs[:, knn.classes_] = knn.predict_proba(x)  # vote fractions; ties matter for pair accuracy
     return {
-        "run": "knn",
+        "run": "knn" if features == "grasp" else f"knn_{features}",
         "k": k,
         "test_episodes": list(test),
-        "test_labels": [data.labels[e] for e in test],
+        "test_labels": [test_data.labels[e] for e in test],
         "test_predictions": knn.predict(x).tolist(),
         "test_probabilities": probs.round(4).tolist(),
     }
@@ -247,10 +306,20 @@ def adopt_split(policy, data: Data, split: dict) -> None:
 
 
 def train_one(
-    data: Data, run: Run, seed: int, split: dict, steps: int, eval_every: int, decision_times: list[float]
+    data: Data,
+    run: Run,
+    seed: int,
+    split: dict,
+    steps: int,
+    eval_every: int,
+    decision_times: list[float],
+    test_data: Data | None = None,
 ) -> dict:
+    """Train ``run`` on ``split``'s training episodes, keep the best model on its val episodes, and score
+    it on its test episodes, of ``test_data`` when given (a recording the model never saw)."""
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
+    test_data = test_data or data
     cfg = LayerClassifierConfig(device="cpu", **WINDOW, **run.policy, recipe=run.recipe)
     torch.manual_seed(seed)
     policy = make_policy(cfg, ds_meta=data.meta)
@@ -293,9 +362,9 @@ def train_one(
                 best, best_state = entry, copy.deepcopy(policy.state_dict())
     policy.load_state_dict(best_state)
     test = list(split["test"])
-    probs = predict(policy, pre, data, test)
+    probs = predict(policy, pre, test_data, test)
     decision = {
-        f"{t:g}": predict(policy, pre, data, test, seconds=t).round(4).tolist() for t in decision_times
+        f"{t:g}": predict(policy, pre, test_data, test, seconds=t).round(4).tolist() for t in decision_times
     }
     return {
         "run": run.name,
@@ -308,9 +377,9 @@ def train_one(
         "train_s_to_best": best["train_s"],
         "train_s": round(train_s, 1),
         "val_accuracy": best["val_accuracy"],
-        "test_accuracy": float(np.mean(probs.argmax(-1) == [data.labels[e] for e in test])),
+        "test_accuracy": float(np.mean(probs.argmax(-1) == [test_data.labels[e] for e in test])),
         "test_episodes": test,
-        "test_labels": [data.labels[e] for e in test],
+        "test_labels": [test_data.labels[e] for e in test],
         "test_predictions": probs.argmax(-1).tolist(),
         "test_probabilities": probs.round(4).tolist(),
         "decision_probabilities": decision,
@@ -451,6 +520,84 @@ def write_tables(results: dict, out: Path) -> str:
     return text
 
 
+def paired_difference(a: np.ndarray, b: np.ndarray, n_boot: int = 4000) -> tuple[float, float, float]:
+    """Mean of ``a - b`` (per-trial scores of two classifiers on the same trials) and its 95% bootstrap
+    interval over the trials."""
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    rng = np.random.default_rng(0)
+    means = d[rng.integers(0, len(d), (n_boot, len(d)))].mean(axis=1)
+    return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
+def write_paper_table(results: dict, table: str, out: Path) -> str:
+    """The paper's Table I (``table="i"``) or II (``"ii"``): one line per ablation run found in ``results``,
+    the paper's figure where this project has it, the static-grasp kNN on the same split seeds, and per pair
+    how much the rub beats (or trails) the kNN on the same test trials, with a paired bootstrap interval."""
+    lines = [f"# The paper's Table {table.upper()} on simulated trials", ""]
+    lines += [f"Written by `{c}`" for c in results.get("commands", [])] + [""]
+    lines += [
+        "Test accuracy pooled over the split seeds run (95% Wilson), per pair as in `accuracy_*.md`. "
+        '"rub - grasp": the pair accuracy of the row minus the static-grasp kNN\'s on the same test trials '
+        "(kNN fitted on the same training trials of the same split seeds), with a 95% paired bootstrap "
+        "interval over those trials: above 0, the rub tells that pair apart better than a static grasp. "
+        '"paper": its test accuracy on real trials, where this project has the figure.',
+        "",
+    ]
+    for name, ds in results["datasets"].items():
+        groups: dict[str, list[dict]] = {}
+        for r in ds["runs"]:
+            groups.setdefault(r["run"], []).append(r)
+        knn_by_seed = {r["split_seed"]: r for r in ds["knn"]}
+        lines += [
+            f"## {name}",
+            "",
+            "| inputs | backbone | head | run | seeds | test acc [95%] | 0 vs 1 | 1 vs 2 | 2 vs 3 | rub - grasp, 0v1 | 1v2 | 2v3 | paper |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]  # fmt: skip
+        for names, inputs, backbone, head in TABLES[table]:
+            run_name = next((n for n in names.split("|") if n in groups), names.split("|")[0])
+            rows = sorted(groups.get(run_name, []), key=lambda r: r["split_seed"])
+            paper = PAPER_FIGURES[table].get(names.split("|")[0])
+            paper_text = _interval(*paper) if paper else "not on record"
+            if not rows:
+                continue
+            s = summary(rows)
+            knn_rows = [knn_by_seed[r["split_seed"]] for r in rows if r["split_seed"] in knn_by_seed]
+            diffs = []
+            for a, b in PAIRS:
+                if len(knn_rows) != len(rows):
+                    diffs.append("-")
+                    continue
+                labels, probs = pooled(rows)
+                knn_labels, knn_probs = pooled(knn_rows)
+                assert (labels == knn_labels).all(), "the kNN and the run scored different test trials"
+                mean, lo, hi = paired_difference(
+                    pair_correct(labels, probs, (a, b)), pair_correct(knn_labels, knn_probs, (a, b))
+                )
+                diffs.append(f"{mean:+.2f} [{lo:+.2f}, {hi:+.2f}]")
+            pairs = " | ".join(_interval(*s["pairs"][f"{a}v{b}"]) for a, b in PAIRS)
+            seeds = ",".join(str(r["split_seed"]) for r in rows)
+            lines.append(
+                f"| {inputs} | {backbone} | {head} | {run_name} | {seeds} | **{_interval(s['correct'], s['n'])}** | "
+                f"{pairs} | {' | '.join(diffs)} | {paper_text} |"
+            )  # fmt: skip
+        for seeds in sorted({tuple(sorted(r["split_seed"] for r in g)) for g in groups.values()}):
+            knn_rows = [knn_by_seed[k] for k in seeds if k in knn_by_seed]
+            if len(knn_rows) == len(seeds):
+                s = summary(knn_rows)
+                pairs = " | ".join(_interval(*s["pairs"][f"{a}v{b}"]) for a, b in PAIRS)
+                lines.append(
+                    f"| static grasp: joints + wrench before the rub | - | kNN (k=5) | knn | {','.join(map(str, seeds))} | "
+                    f"**{_interval(s['correct'], s['n'])}** | {pairs} | 0 | 0 | 0 | - |"
+                )  # fmt: skip
+        lines.append("")
+    text = "\n".join(lines)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".md").write_text(text)
+    out.with_suffix(".json").write_text(json.dumps(results, indent=2))
+    return text
+
+
 def plot_decision_time(results: dict, path: Path) -> None:
     """Accuracy against the seconds of rub seen, with 95% Wilson intervals, one line per run; the kNN
     (which sees only the grasp before the rub) and chance as horizontal references."""
@@ -522,6 +669,8 @@ def main() -> None:
     parser.add_argument("--knn-only", action="store_true", help="--state-only with no runs: the kNN alone")
     parser.add_argument("--merge", nargs="+", type=Path, help="result .json files to combine into --out")
     parser.add_argument("--plot", type=Path, default=None, help="decision-time plot (png)")
+    parser.add_argument("--table", choices=sorted(TABLES), default=None,
+                        help="with --merge: write the paper's Table I (cloth) or II (paper) instead")  # fmt: skip
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "accuracy"))
     args = parser.parse_args()
     out = Path(args.out)
@@ -529,6 +678,9 @@ def main() -> None:
     if args.merge:
         results = merge(args.merge)
         results["commands"].append(command)
+        if args.table:
+            print(write_paper_table(results, args.table, out))
+            return
         print(write_tables(results, out))
         if args.plot:
             plot_decision_time(results, args.plot)

@@ -45,6 +45,9 @@ def test_evaluate_writes_results_figures_and_card(root, checkpoint, tmp_path):
     for name in ("confusion_matrix.png", "tsne.png", "confusion_matrix_baseline.png", "tsne_baseline.png"):
         assert (out / name).stat().st_size > 1000, name
     assert "kNN" in results["baseline"]["method"] and 0 <= results["baseline"]["accuracy"] <= 1
+    probe = results["confound_probe"]  # the pre-contact kNN, scored on the same test episodes
+    assert probe["n_episodes"] == len(split["test"]) and len(probe["predictions"]) == len(split["test"])
+    assert probe["confounded"] == (probe["accuracy_interval"][0] > probe["chance"])
     # The checkpoint now carries the accuracy.
     assert json.loads((ckpt / "test_results.json").read_text())["accuracy"] == results["accuracy"]
     assert "Test accuracy: **" in (ckpt / "README.md").read_text()

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from fixtures.paper_release import write_release
 
 from lerobot_densetact.constants import FLOW_FEATURES, FLOW_SHAPE
 from lerobot_densetact.data.labels import parse_task
@@ -15,23 +16,12 @@ from lerobot_densetact.errors import DenseTactError
 TRIALS, T = 3, 4
 
 
-def _write_release(folder, classes=(0, 1, 2, 3)):
-    rng = np.random.default_rng(0)
-    for k in classes:
-        for name in ("calibrated", "uncalibrated"):
-            flow = rng.random((TRIALS, 2, T, 96, 128), dtype=np.float32) + k
-            np.savez(folder / f"{name}_flow_data_{k}_layers.npz", flow_data=flow)
-        np.savez(folder / f"wrench_data_{k}_layers.npz", wrench_data=np.full((TRIALS, T, 6), k, np.float64))
-        joint = np.arange(TRIALS * T * 4, dtype=np.float64).reshape(TRIALS, T, 4) / 100 + k
-        np.savez(folder / f"joint_data_{k}_layers.npz", joint_data=joint)
-
-
 def test_import_writes_a_prepared_dataset(tmp_path):
     from lerobot.datasets import LeRobotDataset
 
     npz = tmp_path / "zenodo"
     npz.mkdir()
-    _write_release(npz)
+    write_release(npz, trials=TRIALS, frames=T)
     result = import_paper_npz(npz, "cloth", "local/paper_cloth", tmp_path / "cloth", progress=False)
     ds = LeRobotDataset("local/paper_cloth", root=result.root)
     assert ds.num_episodes == 4 * TRIALS and ds.num_frames == 4 * TRIALS * T

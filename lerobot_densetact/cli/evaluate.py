@@ -5,7 +5,8 @@
 
 On the ``test`` split of ``meta/split.json``: one prediction per episode (the window from frame 0, or
 ``--windows=all`` to average windows), accuracy, per-class accuracy, confusion matrix and t-SNE PNGs, a
-static-grasp kNN baseline (:mod:`lerobot_densetact.eval.baseline`), ``results.json``; the checkpoint gets
+static-grasp kNN baseline and the pre-contact confound probe, which warns when the recording order may be
+what the model measures (:mod:`lerobot_densetact.eval.baseline`), ``results.json``; the checkpoint gets
 ``test_results.json`` and an updated model card, which ``--push_to_hub=true --repo_id=me/layer_classifier``
 uploads with the checkpoint. See docs/classifier.md.
 """
@@ -85,7 +86,12 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     from lerobot_densetact.data.labels import parse_task
     from lerobot_densetact.data.reader import EpisodeReader
     from lerobot_densetact.data.split import load_split
-    from lerobot_densetact.eval.baseline import static_grasp_baseline, static_grasp_features
+    from lerobot_densetact.eval.baseline import (
+        confound_probe,
+        pre_contact_features,
+        static_grasp_baseline,
+        static_grasp_features,
+    )
     from lerobot_densetact.eval.checkpoint import write_results_beside_checkpoint
     from lerobot_densetact.eval.metrics import metrics
     from lerobot_densetact.eval.plots import plot_confusion, plot_tsne
@@ -140,7 +146,7 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     def task_of(ep: int) -> str:
         return tasks[ep][0] if isinstance(tasks[ep], list) else tasks[ep]
 
-    labels, preds, probs_all, latents, test_grasp = [], [], [], [], []
+    labels, preds, probs_all, latents, test_grasp, test_early = [], [], [], [], [], []
     for ep in tqdm(episodes, desc=f"Evaluating {cfg.split} episodes", unit="episode"):
         arrays = reader.episode(ep)
         probs, latent = predict_episode(
@@ -152,6 +158,7 @@ def evaluate(cfg: EvaluateConfig) -> dict:
         latents.append(latent.numpy())
         if has_state:
             test_grasp.append(static_grasp_features(arrays[OBS_STATE], names, cfg.grasp_frames))
+            test_early.append(pre_contact_features(arrays[OBS_STATE], names, cfg.grasp_frames))
 
     labels_np, preds_np = np.asarray(labels), np.asarray(preds)
     results = {
@@ -181,11 +188,13 @@ def evaluate(cfg: EvaluateConfig) -> dict:
         figures["tsne"] = "tsne.png"
 
     if test_grasp and train_eps:
-        train_x, train_y = [], []
+        train_x, train_early, train_y = [], [], []
         for ep in tqdm(train_eps, desc="Static-grasp baseline: training episodes", unit="episode"):
             layers = parse_task(task_of(ep)).layers
             if layers < NUM_CLASSES:
-                train_x.append(static_grasp_features(reader.episode(ep)[OBS_STATE], names, cfg.grasp_frames))
+                state = reader.episode(ep)[OBS_STATE]
+                train_x.append(static_grasp_features(state, names, cfg.grasp_frames))
+                train_early.append(pre_contact_features(state, names, cfg.grasp_frames))
                 train_y.append(layers)
         baseline = static_grasp_baseline(train_x, train_y, test_grasp, cfg.knn_k, cfg.grasp_frames)
         baseline.update(
@@ -202,6 +211,19 @@ def evaluate(cfg: EvaluateConfig) -> dict:
         ):
             figures["tsne_baseline"] = "tsne_baseline.png"
         results["baseline"] = baseline
+        results["confound_probe"] = probe = confound_probe(
+            train_early, train_y, test_early, labels_np, cfg.knn_k
+        )
+        if probe["confounded"]:
+            lo, hi = probe["accuracy_interval"]
+            logger.warning(
+                f"What the trials recorded before the fingertips touched anything predicts the label: "
+                f"{probe['accuracy']:.2f} [{lo:.2f}, {hi:.2f}] against {probe['chance']:.2f} by chance. Something "
+                f"that drifts while recording (the gel warming, the LEDs, the wrench offsets) coincides with "
+                f"the classes, as it does when each class is recorded in its own block: the accuracy above "
+                f"may be measuring the recording order. Record the classes interleaved (docs/classifier.md, "
+                f'"Recording order").'
+            )
     results["figures"] = figures
     val = sorted(int(e) for e in split.get("val", []))
     if cfg.update_checkpoint and val:
@@ -252,6 +274,10 @@ def _summary(results: dict) -> str:
     )
     if "baseline" in results:
         line += f"; static-grasp kNN baseline {results['baseline']['accuracy']:.4f}"
+    probe = results.get("confound_probe")
+    if probe:
+        verdict = "CONFOUNDED, see the warning" if probe["confounded"] else "at chance"
+        line += f"; pre-contact confound probe {probe['accuracy']:.4f} ({verdict})"
     return line
 
 

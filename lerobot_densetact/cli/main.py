@@ -7,6 +7,7 @@ COMMANDS = {
     "demo": "simulate, prepare, train and evaluate on the built-in simulator (the main job)",
     "simulate": "record a labelled LeRobotDataset of simulated trials, every class",
     "prepare": "compute tactile optical flow and the train/val/test split: a training-ready dataset",
+    "import-paper": "the paper's published trials (Zenodo NPZ release) as a training-ready dataset",
     "evaluate": "test accuracy, confusion matrix and t-SNE of a trained layer classifier",
     "add-layers": "a copy of a recorded dataset with the layer probabilities, for a downstream policy",
     "calibrate-wrench": "fit the tactile image-to-wrench estimator on frames paired with reference wrenches",

@@ -62,9 +62,14 @@ RECORDING_CRF = 10
 MANIFEST = "densetact_simulate.json"
 # In the parts folder: the settings of the run that writes it, checked by `--resume=true`.
 RUN_FILE = "run.json"
+# LeRobot's aggregation appends each trial to the open data file by reading and rewriting it whole, so a
+# merge costs (trials) x (file size): with LeRobot's 100 MB files, 7 of the 18 minutes of 160 image-holding
+# trials at 128x96 (7.5 MB a trial). Files of a few trials keep the merge linear in the trials.
+MERGE_DATA_FILE_MB = 20
 EXIT_INTERRUPTED = 130  # what a shell reports for a command stopped by Ctrl-C
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 _TRIAL_DIR = re.compile(r"trial_L(\d+)_E(\d+)$")
+ORDERS = ("blocked", "interleaved")
 Trial = tuple[int, int]  # (layers, episode): with the run's seed and material, all that makes a trial
 
 
@@ -104,6 +109,14 @@ class SimulateConfig:
     # machine halves the time). The trials are the same whatever the number.
     num_workers: int | None = None
     teleop: DenseTactRubConfig = field(default_factory=DenseTactRubConfig)
+    # The order in which the trials are recorded, and so the episodes' order: "blocked" (every trial of 0
+    # layers, then of 1, ...: how a person records class by class, as the paper did) or "interleaved" (the
+    # classes take turns). It matters only with a drift.
+    order: str = "blocked"
+    # The recording session's slow drift of the sensors' nuisance parameters (gel temperature, LED output,
+    # the wrench network's offsets, humidity; `sim.materials.SessionDrift`), as a multiple of its nominal
+    # size, from the first trial recorded to the last. 0: every trial draws them independently.
+    drift: float = 0.0
     # Continue a partial run at --dataset.root (one stopped by Ctrl-C, or the parts a killed one left): keep
     # what it finished and record only the trials it lacks, the ones an uninterrupted run would have
     # recorded. The settings that shape a trial must be the partial run's; more --episodes_per_class or
@@ -128,6 +141,10 @@ class SimulateConfig:
             raise DenseTactError(
                 f"layers must be a non-empty list of counts from 0 to {MAX_LAYERS}, got {self.layers}."
             )
+        if self.order not in ORDERS:
+            raise DenseTactError(f"Unknown --order={self.order!r}; give one of {list(ORDERS)}.")
+        if not math.isfinite(self.drift):
+            raise DenseTactError(f"--drift must be a finite number, got {self.drift}.")
         if self.width <= 0 or self.height <= 0 or self.fps <= 0:
             raise DenseTactError(
                 f"width, height and fps must be positive, got {self.width}x{self.height} at {self.fps}."
@@ -146,7 +163,7 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     else:
         _make_room_for_a_new_run(cfg, root)
         done = set()
-    all_trials = [(k, e) for k in cfg.layers for e in range(cfg.episodes_per_class)]
+    all_trials = recording_order(cfg)
     trials = [t for t in all_trials if t not in done]
     os.environ.setdefault(
         "SVT_LOG", "1"
@@ -197,6 +214,21 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     return dataset
 
 
+def recording_order(cfg: SimulateConfig) -> list[Trial]:
+    """Every trial of ``cfg`` in the order a person would record them (``cfg.order``)."""
+    if cfg.order == "interleaved":
+        return [(k, e) for e in range(cfg.episodes_per_class) for k in cfg.layers]
+    return [(k, e) for k in cfg.layers for e in range(cfg.episodes_per_class)]
+
+
+def session_positions(cfg: SimulateConfig) -> dict[Trial, float]:
+    """Each trial's place in the drifting session, scaled by ``cfg.drift`` (``sim.World``'s
+    ``session_position``): from -drift/2 for the first trial recorded to +drift/2 for the last."""
+    order = recording_order(cfg)
+    span = max(len(order) - 1, 1)
+    return {trial: cfg.drift * (i / span - 0.5) for i, trial in enumerate(order)}
+
+
 def run_settings(cfg: SimulateConfig) -> dict:
     """Everything besides a trial's (layers, episode) that shapes its recording, keyed by its flag: a resumed
     run must match the run it continues, or its episodes would not be those trials."""
@@ -210,7 +242,12 @@ def run_settings(cfg: SimulateConfig) -> dict:
         "grasp_force_threshold": cfg.grasp_force_threshold,
         "teleop": teleop,
         "dataset": {"video": cfg.dataset.video, "rgb_encoder": dataclasses.asdict(cfg.dataset.rgb_encoder)},
+        "order": cfg.order,
+        "drift": cfg.drift,
     }
+    if cfg.drift:
+        # A trial's drift depends on its place among all the trials: more of them would move every one.
+        settings |= {"layers": list(cfg.layers), "episodes_per_class": cfg.episodes_per_class}
     return json.loads(json.dumps(settings, default=str))
 
 
@@ -344,7 +381,13 @@ def _merge(repo_id: str, root: Path, order: list[Trial], run: dict) -> list[Tria
         sources += [(f"{repo_id}_{_trial_name(t)}", finished[t]) for t in new]
         merging = root.with_name(f".{root.name}.merging")
         shutil.rmtree(merging, ignore_errors=True)
-        aggregate_datasets([r for r, _ in sources], repo_id, roots=[p for _, p in sources], aggr_root=merging)
+        aggregate_datasets(
+            [r for r, _ in sources],
+            repo_id,
+            roots=[p for _, p in sources],
+            aggr_root=merging,
+            data_files_size_in_mb=MERGE_DATA_FILE_MB,
+        )
         held = held + new
         (merging / "meta" / MANIFEST).write_text(
             json.dumps({"run": run, "trials": [{"layers": k, "episode": e} for k, e in held]}, indent=1)
@@ -396,6 +439,7 @@ def record_trials(
         hw_to_dataset_features(robot.observation_features, OBS_STR, cfg.dataset.video),
     )
     frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
+    positions = session_positions(cfg)
     robot.connect()
     teleop.connect()
     try:
@@ -416,7 +460,12 @@ def record_trials(
             )
             try:
                 task = format_task(cfg.material, layers)
-                robot.sim.new_trial(cfg.material, layers, trial_seed(cfg.seed, cfg.material, layers, episode))
+                robot.sim.new_trial(
+                    cfg.material,
+                    layers,
+                    trial_seed(cfg.seed, cfg.material, layers, episode),
+                    session_position=positions[(layers, episode)],
+                )
                 teleop.start_trial()
                 for _ in range(frames_per_trial):
                     observation = robot.get_observation()

@@ -2,6 +2,11 @@
 wrench averaged over the frames just before the rub starts (the settled grasp), fitted on the training
 episodes. It answers the question the paper asks: does the dynamic rub tell more than a static grasp?
 
+The confound probe uses the same kNN on what the trial records before the fingertips touch the material:
+nothing there can know the stack, so a probe above chance has learned when a trial was recorded (the gel
+warming, the LEDs dimming, the wrench estimate's offsets drifting), and on data recorded class by class that
+is the label. It is what a user with real data runs to see whether their recording order is a confound.
+
 The rub start is detected from the data, never from the label: the first frame where the distal joints
 have moved more than a quarter of their largest excursion from the closed pose; when the distal joints
 never move, the end of closing (the proximal joints' speed falls below 10% of its peak) is used.
@@ -11,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from lerobot_densetact.constants import NUM_CLASSES, POSITION_FEATURES, WRENCH_FEATURES
+from lerobot_densetact.constants import CURRENT_FEATURES, NUM_CLASSES, POSITION_FEATURES, WRENCH_FEATURES
+from lerobot_densetact.eval.metrics import wilson_interval
 
 DISTAL = ("left_distal.pos", "right_distal.pos")
 PROXIMAL = ("left_proximal.pos", "right_proximal.pos")
@@ -38,6 +44,39 @@ def static_grasp_features(state: np.ndarray, names: list[str], n_frames: int = 5
     lo, hi = max(0, t - n_frames), max(1, t)
     cols = [names.index(n) for n in (*POSITION_FEATURES, *WRENCH_FEATURES)]
     return state[lo:hi, cols].mean(axis=0)
+
+
+def pre_contact_features(state: np.ndarray, names: list[str], n_frames: int = 5) -> np.ndarray:
+    """Joints, motor currents and wrench averaged over a trial's first ``n_frames`` frames, while the
+    gripper is still closing on air (its fingertips meet the stack seconds later, at the earliest frame
+    50 in the simulator's trials): the confound probe's features."""
+    cols = [names.index(n) for n in (*POSITION_FEATURES, *CURRENT_FEATURES, *WRENCH_FEATURES)]
+    return state[:n_frames, cols].mean(axis=0)
+
+
+def confound_probe(
+    train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray, k: int
+) -> dict:
+    """The kNN on pre-contact features, fitted on the training episodes and scored on the test episodes.
+
+    ``confounded`` when the lower end of the accuracy's 95% Wilson interval is above chance, taken as the
+    test set's most frequent class (what always answering that class scores)."""
+    knn, k = fit_static_grasp_knn(np.asarray(train_x), np.asarray(train_y), k)
+    test_y = np.asarray(test_y)
+    predictions = knn.predict(np.asarray(test_x))
+    correct, n = int((predictions == test_y).sum()), len(test_y)
+    lo, hi = wilson_interval(correct, n)
+    chance = float(np.bincount(test_y).max() / n)
+    return {
+        "method": f"kNN (k={k}) on joints + currents + wrench averaged over the trial's first frames",
+        "accuracy": correct / n,
+        "n_correct": correct,
+        "n_episodes": n,
+        "accuracy_interval": [lo, hi],
+        "chance": chance,
+        "confounded": bool(lo > chance),
+        "predictions": predictions.tolist(),
+    }
 
 
 def fit_static_grasp_knn(train_x: np.ndarray, train_y: np.ndarray, k: int):

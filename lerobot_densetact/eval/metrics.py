@@ -73,6 +73,13 @@ def pair_accuracy(labels: np.ndarray, probs: np.ndarray, pair: tuple[int, int]) 
     elsewhere. An exact tie (common for a kNN's vote fractions, e.g. both 0) counts as half a correct
     trial, the expectation of a coin flip, so ties neither help nor hurt.
     """
+    right = pair_correct(labels, probs, pair)
+    return float(right.sum()), len(right)
+
+
+def pair_correct(labels: np.ndarray, probs: np.ndarray, pair: tuple[int, int]) -> np.ndarray:
+    """Per trial labelled a or b (in their order in ``labels``): 1 when :func:`pair_accuracy` counts it
+    right, 0 when wrong, 0.5 for a tie; what a paired comparison of two classifiers needs."""
     labels = np.asarray(labels)
     probs = np.asarray(probs, dtype=np.float64)
     a, b = pair
@@ -80,4 +87,4 @@ def pair_accuracy(labels: np.ndarray, probs: np.ndarray, pair: tuple[int, int]) 
     pa, pb, y = probs[rows, a], probs[rows, b], labels[rows]
     right = np.where(y == a, pa > pb, pb > pa).astype(np.float64)
     right[pa == pb] = 0.5
-    return float(right.sum()), int(rows.sum())
+    return right

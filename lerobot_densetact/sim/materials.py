@@ -11,7 +11,7 @@ Units are SI throughout (m, N, Pa, s) unless a name says otherwise.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -283,6 +283,50 @@ def sample_params(seed: int) -> TrialParams:
         exposure=exposure,  # type: ignore[arg-type]
         noise_dn=noise_dn,  # type: ignore[arg-type]
         noise_seed=noise_seed,
+    )
+
+
+@dataclass(frozen=True)
+class SessionDrift:
+    """How far a recording session's slow nuisance changes move a trial from its first trial to its last
+    (the nominal drift; ``densetact simulate --drift`` scales it). None of them knows the stack.
+
+    * ``gel_modulus``: -5 %. The gel warms by about 5 degC over a session of hours (its LEDs and the lab),
+      and silicone's modulus falls by about 1 % per degC (see :func:`sample_params`); softer gels close
+      further, so the grasp angle drifts by about half a silk layer.
+    * ``exposure``: -3 %. White LEDs lose about 0.3 % of their flux per degC of junction temperature
+      (typical datasheet derating); a 10 degC warm-up.
+    * ``wrench_bias``: +1 trial-to-trial offset spread (``WRENCH_BIAS_FRACTION`` of each axis' range): the
+      image-to-wrench network sees a warmer, dimmer gel and its offsets move. This is a stated assumption
+      (no drift of the calibrated sensor is on record), chosen as large as the spread it already has.
+    * ``friction``: +10 %: the humidity and contamination change that :func:`sample_params` allows between
+      sessions, here spread over one session.
+    """
+
+    gel_modulus: float = -0.05
+    exposure: float = -0.03
+    wrench_bias: float = 1.0
+    friction: float = 0.10
+
+
+SESSION_DRIFT = SessionDrift()
+
+
+def drift_params(params: TrialParams, position: float, drift: float = SESSION_DRIFT) -> TrialParams:
+    """``params`` of a trial recorded at ``position`` in its session (-0.5 for the first trial, +0.5 for the
+    last; 0 is the session's middle, where the drift is none), moved by the session's slow drift."""
+    if position == 0.0:
+        return params
+    gel = tuple(v * (1.0 + drift.gel_modulus * position) for v in params.gel_modulus_scale)
+    exposure = tuple(v * (1.0 + drift.exposure * position) for v in params.exposure)
+    bias_step = drift.wrench_bias * position * WRENCH_BIAS_FRACTION * WRENCH_RANGE
+    bias = tuple(float(v + d) for v, d in zip(params.wrench_bias, bias_step, strict=True))
+    return replace(
+        params,
+        friction_common=params.friction_common * (1.0 + drift.friction * position),
+        gel_modulus_scale=gel,
+        exposure=exposure,
+        wrench_bias=bias,
     )
 
 

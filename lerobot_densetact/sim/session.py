@@ -171,13 +171,20 @@ class SimSession:
             self.sync()
             time.sleep(period_s)
 
-    def new_trial(self, material: str, layers: int, seed: int) -> None:
+    def new_trial(self, material: str, layers: int, seed: int, session_position: float = 0.0) -> None:
         """Put a fresh stack in the gripper (a new trial), keeping the motors' configuration, as a person
-        re-placing the cloth between episodes would."""
+        re-placing the cloth between episodes would; ``session_position`` is the trial's place in a drifting
+        recording session (``World``)."""
         with self.lock:
             old = self.world
             self.world = World(
-                material, layers, seed, width=self.width, height=self.height, physics_hz=self.physics_hz
+                material,
+                layers,
+                seed,
+                width=self.width,
+                height=self.height,
+                physics_hz=self.physics_hz,
+                session_position=session_position,
             )
             self._world_t0 = self.now()
             self.removed = False

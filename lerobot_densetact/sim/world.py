@@ -46,6 +46,7 @@ from .materials import (
     Material,
     Stack,
     TrialParams,
+    drift_params,
     hertz_constant,
     sample_params,
 )
@@ -96,7 +97,9 @@ class World:
 
     At construction the gripper is assembled with torque off, resting in the open pose
     [-0.9, 1.8, 0.9, -1.8] rad, the control tables at factory values and the stack between the (not
-    touching) fingertips. ``seed`` draws the trial's physical variation (:func:`sample_params`).
+    touching) fingertips. ``seed`` draws the trial's physical variation (:func:`sample_params`), and
+    ``session_position`` moves it by the recording session's slow drift (:func:`drift_params`: -0.5 at the
+    session's first trial, +0.5 at its last, times the drift's scale; 0, no drift, by default).
     """
 
     def __init__(
@@ -109,6 +112,7 @@ class World:
         physics_hz: float = 1000.0,
         *,
         compression: str = "fast",
+        session_position: float = 0.0,
     ) -> None:
         mat = check_material(material)
         check_layers(layers)
@@ -119,7 +123,7 @@ class World:
         self.width, self.height = int(width), int(height)
         self.physics_hz = float(physics_hz)
         self.dt = 1.0 / self.physics_hz
-        self.params: TrialParams = sample_params(self.seed)
+        self.params: TrialParams = drift_params(sample_params(self.seed), session_position)
         self.stack = Stack(self.material, int(layers), self.params)
         self.motors: tuple[SimMotor, SimMotor, SimMotor, SimMotor] = tuple(
             SimMotor(i + 1, a) for i, a in enumerate(OPEN_POSE_RAD)

@@ -1,0 +1,219 @@
+"""The confound probe: does a classifier trained on trials recorded class by class learn the recording?
+
+The paper recorded each class in its own block of trials. Whatever drifts during a session (the gel warming,
+the LEDs dimming, the wrench estimate's offsets, the humidity) then changes with the label, and a model can
+score by telling early trials from late ones. Two recordings of the same classes tell:
+
+- ``blocked``: the classes one after the other (0 layers first), the way the paper and most people record;
+- ``interleaved``: the classes taking turns, so the drift is spread over every class alike.
+
+Rows, each over ``--split-seeds`` split seeds, all tested on trials of the *interleaved* recording except
+the first:
+
+- ``blocked -> blocked``: train and test on the blocked recording: what a user who recorded class by class
+  reports to themselves;
+- ``blocked -> interleaved``: the same training trials, tested on the interleaved recording's test trials;
+- ``interleaved -> interleaved``: train and test on the interleaved recording.
+
+For each: the model (``--runs``), the static-grasp kNN and the pre-contact probe (``densetact evaluate``'s
+``confound_probe``: the kNN on what the trial records before the fingertips touch anything, which cannot know
+the stack). A model that has learned the stack scores the same on both recordings; one that has learned
+the drift loses accuracy on the interleaved one, and the probe beats chance on the blocked one.
+
+Simulated, the two recordings are made by ``densetact simulate --order=blocked|interleaved --drift=...``
+(the drift: ``sim.materials.SessionDrift``) with different seeds, so no trial is in both, then prepared:
+
+    .venv/bin/python benchmarks/bench_confound.py --simulate data/confound --episodes-per-class 30 \\
+        [--drift 1.0] [--runs default] [--split-seeds 3] [--out benchmarks/results/accuracy_confound]
+
+With real data, the check needs no second gripper: record a few trials of each class interleaved (a
+``lerobot-record`` session whose ``--dataset.single_task`` changes every episode), prepare both, and run
+
+    .venv/bin/python benchmarks/bench_confound.py --blocked data/mine_flow --interleaved data/mine_mixed_flow
+
+or, with one recording only, ``--blocked data/mine`` (``--state-only``: a recorded dataset will do) for the
+pre-contact probe alone. ``densetact evaluate`` runs the same probe on every evaluation and warns when it
+beats chance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from bench_accuracy import RUNS, WINDOW, Data, _interval, knn_baseline, needs_flow, summary, train_one
+
+ROOT = Path(__file__).resolve().parents[1]
+ROWS = ("blocked -> blocked", "blocked -> interleaved", "interleaved -> interleaved")
+
+
+def densetact(*args: str) -> None:
+    exe = Path(sys.executable).with_name("densetact")
+    subprocess.run([str(exe), *args], check=True)
+
+
+def record(root: Path, order: str, seed: int, args) -> Path:
+    """Record and prepare one simulated session at ``root/<order>``; return the prepared root."""
+    raw, prepared = root / order, root / f"{order}_flow"
+    if (prepared / "meta" / "split.json").is_file():
+        return prepared
+    densetact(
+        "simulate",
+        f"--material={args.material}",
+        f"--episodes_per_class={args.episodes_per_class}",
+        f"--seed={seed}",
+        f"--order={order}",
+        f"--drift={args.drift}",
+        f"--width={args.width}",
+        f"--height={args.height}",
+        f"--dataset.repo_id=local/confound_{order}",
+        f"--dataset.root={raw}",
+        "--dataset.video=false",
+        "--dataset.overwrite=true",
+    )
+    densetact(
+        "prepare",
+        f"--dataset.repo_id=local/confound_{order}",
+        f"--dataset.root={raw}",
+        "--method=farneback_quarter",
+        "--overwrite=true",
+    )
+    return prepared
+
+
+def cross_split(train_split: dict, test_split: dict) -> dict:
+    """Train and val episodes of one recording, test episodes of the other."""
+    return {**train_split, "test": list(test_split["test"])}
+
+
+def write_table(results: dict, out: Path) -> str:
+    lines = ["# Confound probe: blocked against interleaved recording", ""]
+    lines += [f"Written by `{c}`" for c in results["commands"]] + [""]
+    lines += [
+        f"Recordings: {results['recordings']}. Window {WINDOW['n_frames']} x {WINDOW['frame_stride']}; "
+        "test accuracy pooled over the split seeds, 95% Wilson; chance 0.25. The pre-contact probe is a kNN "
+        "on the trial's first 5 frames (gripper closing on air): above chance, it has learned the recording, "
+        "not the stack.",
+        "",
+        "| train -> test | what | seeds | test acc [95%] | 0 vs 1 | 1 vs 2 | 2 vs 3 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in ROWS:
+        entry = results["rows"].get(row)
+        if not entry:
+            continue
+        for what, rows in entry.items():
+            if not rows:
+                continue
+            s = summary(rows)
+            pairs = " | ".join(_interval(*s["pairs"][p]) for p in ("0v1", "1v2", "2v3"))
+            lines.append(
+                f"| {row} | {what} | {len(rows)} | **{_interval(s['correct'], s['n'])}** | {pairs} |"
+            )
+    lines.append("")
+    text = "\n".join(lines)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".md").write_text(text)
+    out.with_suffix(".json").write_text(json.dumps(results, indent=2))
+    return text
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--simulate", type=Path, help="record both sessions here (simulated)")
+    parser.add_argument("--blocked", type=Path, help="a dataset recorded class by class")
+    parser.add_argument("--interleaved", type=Path, help="a dataset of the same classes, interleaved")
+    parser.add_argument("--material", default="cloth")
+    parser.add_argument("--episodes-per-class", type=int, default=30)
+    parser.add_argument("--drift", type=float, default=1.0, help="multiple of the nominal session drift")
+    parser.add_argument("--seed", type=int, default=21, help="the blocked session's; the interleaved: +1")
+    parser.add_argument("--width", type=int, default=128)
+    parser.add_argument("--height", type=int, default=96)
+    parser.add_argument("--runs", default="default", help=f"comma-separated, from {list(RUNS)}; '' for none")
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--eval-every", type=int, default=10)
+    parser.add_argument("--split-seeds", type=int, default=3)
+    parser.add_argument("--first-split-seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--state-only", action="store_true", help="read only observation.state: kNNs only")
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "accuracy_confound"))
+    args = parser.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)
+    names = [n for n in args.runs.split(",") if n]
+    unknown = [n for n in names if n not in RUNS]
+    if unknown:
+        parser.error(f"unknown --runs {unknown}; choose from {list(RUNS)}")
+    if args.state_only and any(needs_flow(RUNS[n]) for n in names):
+        parser.error("--state-only reads no flow: give --runs='' or runs without flow (no_flow, joints_only)")
+    if args.simulate:
+        blocked = record(args.simulate, "blocked", args.seed, args)
+        interleaved = record(args.simulate, "interleaved", args.seed + 1, args)
+    elif args.blocked:
+        blocked, interleaved = args.blocked, args.interleaved
+    else:
+        parser.error("give --simulate <folder>, or --blocked <dataset> [--interleaved <dataset>]")
+    results = {
+        "commands": ["python benchmarks/bench_confound.py " + shlex.join(sys.argv[1:])],
+        "recordings": {"blocked": str(blocked), "interleaved": str(interleaved) if interleaved else None},
+        "drift": args.drift if args.simulate else None,
+        "window": WINDOW,
+        "rows": {},
+    }
+    out = Path(args.out)
+    data_b = Data(blocked, state_only=args.state_only)
+    data_i = Data(interleaved, state_only=args.state_only) if interleaved else None
+    seeds = range(args.first_split_seed, args.first_split_seed + args.split_seeds)
+    plans = [(ROWS[0], data_b, data_b, False)]
+    if data_i is not None:
+        plans += [(ROWS[1], data_b, data_i, True), (ROWS[2], data_i, data_i, False)]
+    for row, train_data, test_data, crossed in plans:
+        entry = results["rows"].setdefault(row, {"static-grasp kNN": [], "pre-contact probe (kNN)": []})
+        for seed in seeds:
+            train_split = train_data.resplit(seed)
+            split = cross_split(train_split, test_data.resplit(seed)) if crossed else train_split
+            other = test_data if crossed else None
+            entry["static-grasp kNN"].append(
+                {**knn_baseline(train_data, split, test_data=other), "split_seed": seed}
+            )
+            entry["pre-contact probe (kNN)"].append(
+                {
+                    **knn_baseline(train_data, split, test_data=other, features="pre_contact"),
+                    "split_seed": seed,
+                }
+            )
+        write_table(results, out)
+    for name in names:
+        for row, train_data, test_data, crossed in plans:
+            rows = results["rows"][row].setdefault(RUNS[name].description, [])
+            for seed in seeds:
+                train_split = train_data.resplit(seed)
+                split = cross_split(train_split, test_data.resplit(seed)) if crossed else train_split
+                t0 = time.perf_counter()
+                r = train_one(train_data, RUNS[name], seed, split, args.steps, args.eval_every, [],
+                              test_data=test_data if crossed else None)  # fmt: skip
+                r["wall_s"] = round(time.perf_counter() - t0, 1)
+                rows.append(r)
+                print(f"{row} {name} split seed {seed}: val {r['val_accuracy']:.3f} test {r['test_accuracy']:.3f}", flush=True)  # fmt: skip
+                write_table(results, out)
+    print(write_table(results, out))
+    probe = results["rows"][ROWS[0]]["pre-contact probe (kNN)"]
+    s = summary(probe)
+    lo = s["wilson95"][0]
+    verdict = "above chance: the recording order is a confound" if lo > 0.25 else "not above chance"
+    print(f"\nPre-contact probe on {blocked}: {_interval(s['correct'], s['n'])}, {verdict}.")
+    if data_i is None:
+        print(
+            "To measure what it costs, record a few trials of each class interleaved into a second dataset "
+            "and run again with --interleaved <that dataset>."
+        )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

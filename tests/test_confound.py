@@ -1,0 +1,158 @@
+"""Recording order and session drift: the simulator's drift moves nuisance parameters only, the simulate
+command orders and drifts its trials as asked, and the pre-contact probe tells a confounded recording."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lerobot_densetact.cli.simulate import (
+    SimulateConfig,
+    SimulateDatasetConfig,
+    recording_order,
+    run_settings,
+    session_positions,
+    simulate,
+)
+from lerobot_densetact.constants import RECORDED_STATE_FEATURES, STATE_FEATURES
+from lerobot_densetact.errors import DenseTactError
+from lerobot_densetact.eval.baseline import confound_probe, pre_contact_features
+from lerobot_densetact.eval.metrics import pair_accuracy, pair_correct
+from lerobot_densetact.sim import World
+from lerobot_densetact.sim.materials import (
+    SESSION_DRIFT,
+    WRENCH_BIAS_FRACTION,
+    WRENCH_RANGE,
+    drift_params,
+    sample_params,
+)
+from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
+
+DRIFTED = {"friction_common", "gel_modulus_scale", "exposure", "wrench_bias"}
+
+
+def test_drift_moves_only_the_nuisance_parameters_and_none_in_the_middle():
+    params = sample_params(7)
+    assert drift_params(params, 0.0) == params
+    late = drift_params(params, 0.5)
+    changed = {f.name for f in dataclasses.fields(params) if getattr(params, f.name) != getattr(late, f.name)}
+    assert changed == DRIFTED
+    # The gel softens and the LEDs dim as the session goes on, by the nominal halves at its end.
+    np.testing.assert_allclose(
+        np.divide(late.gel_modulus_scale, params.gel_modulus_scale), 1 + 0.5 * SESSION_DRIFT.gel_modulus
+    )
+    assert all(a < b for a, b in zip(late.exposure, params.exposure, strict=True))
+    early = drift_params(params, -0.5)
+    assert all(
+        e < p < la for e, p, la in zip(early.wrench_bias, params.wrench_bias, late.wrench_bias, strict=True)
+    )
+
+
+def test_a_world_late_in_a_drifting_session_draws_the_drifted_parameters():
+    plain = World("cloth", 2, seed=3, width=64, height=48)
+    late = World("cloth", 2, seed=3, width=64, height=48, session_position=0.5)
+    assert late.params == drift_params(plain.params, 0.5) != plain.params
+
+
+def config(**kw) -> SimulateConfig:
+    return SimulateConfig(layers=[0, 1, 2], episodes_per_class=2, **kw)
+
+
+def test_blocked_and_interleaved_orders_and_the_drift_across_them():
+    assert recording_order(config()) == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    order = recording_order(config(order="interleaved"))
+    assert order == [(0, 0), (1, 0), (2, 0), (0, 1), (1, 1), (2, 1)]
+    positions = session_positions(config(order="interleaved", drift=2.0))
+    assert positions[(0, 0)] == -1.0 and positions[(2, 1)] == 1.0
+    assert [positions[t] for t in order] == sorted(positions.values())
+    assert set(session_positions(config()).values()) == {0.0}  # no drift by default
+    # A resumed run must be the same session: the order and drift are part of its settings.
+    assert run_settings(config(order="interleaved", drift=1.0))["order"] == "interleaved"
+    with pytest.raises(DenseTactError, match="--order"):
+        config(order="shuffled")
+
+
+def test_simulate_records_the_interleaved_order_with_its_drift(tmp_path):
+    short = DenseTactRubConfig(idle_s=0.5, close_steps=20, rub_periods=1, release_s=0.2)
+
+    def record(name: str, drift: float):
+        root = tmp_path / name
+        cfg = SimulateConfig(
+            dataset=SimulateDatasetConfig(
+                repo_id="local/mix", root=root, video=False, image_writer_threads=0
+            ),
+            layers=[0, 3],
+            episodes_per_class=2,
+            width=64,
+            height=48,
+            teleop=short,
+            num_workers=1,
+            order="interleaved",
+            drift=drift,
+        )
+        return simulate(cfg), session_positions(cfg), recording_order(cfg)
+
+    dataset, positions, order = record("drift", 4.0)
+    plain, _, _ = record("plain", 0.0)
+    tasks = [dataset.meta.episodes["tasks"][e][0] for e in range(dataset.num_episodes)]
+    assert tasks == ["0 layers of cloth", "3 layers of cloth"] * 2
+    # Before contact the wrench estimate reads its offset only: the drifted recording's is the plain one's
+    # moved by the drift at each trial's place in the session, climbing from the first trial to the last.
+    fz = RECORDED_STATE_FEATURES.index("tactile_left.fz")
+    shifts = []
+    for ds in (dataset, plain):
+        state = np.asarray(ds.hf_dataset["observation.state"])
+        episode = np.asarray(ds.hf_dataset["episode_index"])
+        shifts.append([state[episode == e][:3, fz].mean() for e in range(4)])
+    expected = [
+        positions[t] * SESSION_DRIFT.wrench_bias * WRENCH_BIAS_FRACTION * WRENCH_RANGE[2] for t in order
+    ]
+    np.testing.assert_allclose(np.subtract(*shifts), expected, atol=1e-4)
+
+
+def probe_data(rng, shift: float, n: int):
+    labels = np.repeat(np.arange(4), n)
+    x = rng.normal(size=(4 * n, len(STATE_FEATURES)))
+    x[:, -6:] += (
+        shift * labels[:, None]
+    )  # wrench offsets that climb class by class, as in a blocked recording
+    return x, labels
+
+
+def test_the_pre_contact_probe_flags_a_drift_that_follows_the_classes_only():
+    rng = np.random.default_rng(0)
+    train_x, train_y = probe_data(rng, 1.0, 40)
+    test_x, test_y = probe_data(rng, 1.0, 15)
+    confounded = confound_probe(train_x, train_y, test_x, test_y, k=5)
+    assert confounded["confounded"] and confounded["accuracy"] > 0.5 and confounded["chance"] == 0.25
+    train_x, train_y = probe_data(rng, 0.0, 40)
+    test_x, test_y = probe_data(rng, 0.0, 15)
+    clean = confound_probe(train_x, train_y, test_x, test_y, k=5)
+    assert not clean["confounded"]
+
+
+def test_pre_contact_features_are_the_first_frames_by_name():
+    names = list(RECORDED_STATE_FEATURES)
+    state = np.zeros((50, len(names)))
+    state[:5, names.index("tactile_left.fx")] = 0.3
+    state[5:, names.index("tactile_left.fx")] = 9.0  # contact: not the probe's business
+    state[:, names.index("tactile_left.frame_interval_s")] = 7.0  # about the camera: left out
+    features = pre_contact_features(state, names, n_frames=5)
+    assert len(features) == len(STATE_FEATURES) and features.max() == pytest.approx(0.3)
+
+
+def test_pair_correct_is_pair_accuracy_per_trial():
+    labels = np.array([0, 1, 2, 3, 2, 3])
+    probs = np.array(
+        [
+            [0.6, 0.4, 0, 0],
+            [0.5, 0.5, 0, 0],
+            [0, 0, 0.2, 0.8],
+            [0, 0, 0.1, 0.9],
+            [0, 0, 0.7, 0.3],
+            [1, 0, 0, 0],
+        ]
+    )
+    np.testing.assert_array_equal(pair_correct(labels, probs, (0, 1)), [1.0, 0.5])
+    np.testing.assert_array_equal(pair_correct(labels, probs, (2, 3)), [0.0, 1.0, 1.0, 0.5])  # a tie: half
+    assert pair_accuracy(labels, probs, (2, 3)) == (2.5, 4)
