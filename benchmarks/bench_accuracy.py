@@ -430,6 +430,15 @@ def decision_summary(rows: list[dict]) -> dict[str, tuple[int, int]]:
     return out
 
 
+def save(lines: list[str], results: dict, out: Path) -> str:
+    """Write the table ``lines`` to ``out``.md and ``results`` to ``out``.json; return the table."""
+    text = "\n".join(lines)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".md").write_text(text)
+    out.with_suffix(".json").write_text(json.dumps(results, indent=2))
+    return text
+
+
 def write_tables(results: dict, out: Path) -> str:
     lines = ["# Layer classifier on simulated trials", ""]
     lines += [f"Written by `{c}`" for c in results.get("commands", [])] + [""]
@@ -513,11 +522,7 @@ def write_tables(results: dict, out: Path) -> str:
             k = int(np.sum(np.array(r["test_predictions"]) == r["test_labels"]))
             lines.append(f"| {r['run']} | {r['split_seed']} | {r['best_step']} of {r['steps']} | {r['val_accuracy']:.2f} | {_interval(k, len(r['test_labels']))} |")  # fmt: skip
         lines.append("")
-    text = "\n".join(lines)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".md").write_text(text)
-    out.with_suffix(".json").write_text(json.dumps(results, indent=2))
-    return text
+    return save(lines, results, out)
 
 
 def paired_difference(a: np.ndarray, b: np.ndarray, n_boot: int = 4000) -> tuple[float, float, float]:
@@ -591,11 +596,7 @@ def write_paper_table(results: dict, table: str, out: Path) -> str:
                     f"**{_interval(s['correct'], s['n'])}** | {pairs} | 0 | 0 | 0 | - |"
                 )  # fmt: skip
         lines.append("")
-    text = "\n".join(lines)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".md").write_text(text)
-    out.with_suffix(".json").write_text(json.dumps(results, indent=2))
-    return text
+    return save(lines, results, out)
 
 
 def plot_decision_time(results: dict, path: Path) -> None:

@@ -39,14 +39,13 @@ beats chance.
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from bench_accuracy import RUNS, WINDOW, Data, _interval, knn_baseline, needs_flow, summary, train_one
+from bench_accuracy import RUNS, WINDOW, Data, _interval, knn_baseline, needs_flow, save, summary, train_one
 
 ROOT = Path(__file__).resolve().parents[1]
 ROWS = ("blocked -> blocked", "blocked -> interleaved", "interleaved -> interleaved")
@@ -75,6 +74,7 @@ def record(root: Path, order: str, seed: int, args) -> Path:
         f"--dataset.root={raw}",
         "--dataset.video=false",
         "--dataset.overwrite=true",
+        *([f"--num_workers={args.workers}"] if args.workers else []),
     )
     densetact(
         "prepare",
@@ -82,6 +82,7 @@ def record(root: Path, order: str, seed: int, args) -> Path:
         f"--dataset.root={raw}",
         "--method=farneback_quarter",
         "--overwrite=true",
+        *([f"--num_workers={args.workers}"] if args.workers else []),
     )
     return prepared
 
@@ -116,11 +117,7 @@ def write_table(results: dict, out: Path) -> str:
                 f"| {row} | {what} | {len(rows)} | **{_interval(s['correct'], s['n'])}** | {pairs} |"
             )
     lines.append("")
-    text = "\n".join(lines)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".md").write_text(text)
-    out.with_suffix(".json").write_text(json.dumps(results, indent=2))
-    return text
+    return save(lines, results, out)
 
 
 def main() -> None:
@@ -132,6 +129,7 @@ def main() -> None:
     parser.add_argument("--episodes-per-class", type=int, default=30)
     parser.add_argument("--drift", type=float, default=1.0, help="multiple of the nominal session drift")
     parser.add_argument("--seed", type=int, default=21, help="the blocked session's; the interleaved: +1")
+    parser.add_argument("--workers", type=int, default=None, help="processes for simulate and prepare")
     parser.add_argument("--width", type=int, default=128)
     parser.add_argument("--height", type=int, default=96)
     parser.add_argument("--runs", default="default", help=f"comma-separated, from {list(RUNS)}; '' for none")

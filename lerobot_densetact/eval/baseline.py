@@ -48,8 +48,8 @@ def static_grasp_features(state: np.ndarray, names: list[str], n_frames: int = 5
 
 def pre_contact_features(state: np.ndarray, names: list[str], n_frames: int = 5) -> np.ndarray:
     """Joints, motor currents and wrench averaged over a trial's first ``n_frames`` frames, while the
-    gripper is still closing on air (its fingertips meet the stack seconds later, at the earliest frame
-    50 in the simulator's trials): the confound probe's features."""
+    gripper still idles open (the trial's first second, ``protocol``'s idle; closing starts after it): the
+    confound probe's features."""
     cols = [names.index(n) for n in (*POSITION_FEATURES, *CURRENT_FEATURES, *WRENCH_FEATURES)]
     return state[:n_frames, cols].mean(axis=0)
 
