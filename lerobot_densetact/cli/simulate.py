@@ -11,6 +11,10 @@ LeRobot has finalised it (LeRobot writes a dataset's episode index and its data 
 a dataset killed before that does not load). The finished trials are merged into the root when the run
 ends, fails or is stopped with Ctrl-C; after a SIGKILL they stay in the parts folder, and `--resume=true`
 merges them and records the trials that are missing, with the seeds an uninterrupted run would have used.
+
+The trials are recorded class by class (``--order=blocked``, as a person does) or taking turns
+(``--order=interleaved``); with ``--drift`` the sensors drift over the session as the trials go by
+(``sim.materials.SessionDrift``), for the confound probe (``benchmarks/bench_confound.py``).
 """
 
 import contextlib
