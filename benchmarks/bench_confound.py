@@ -61,6 +61,8 @@ def record(root: Path, order: str, seed: int, args) -> Path:
     raw, prepared = root / order, root / f"{order}_flow"
     if (prepared / "meta" / "split.json").is_file():
         return prepared
+    if args.state_only and (raw / "meta" / "info.json").is_file():
+        return raw
     densetact(
         "simulate",
         f"--material={args.material}",
@@ -76,6 +78,8 @@ def record(root: Path, order: str, seed: int, args) -> Path:
         "--dataset.overwrite=true",
         *([f"--num_workers={args.workers}"] if args.workers else []),
     )
+    if args.state_only:  # the kNNs read the recording itself
+        return raw
     densetact(
         "prepare",
         f"--dataset.repo_id=local/confound_{order}",

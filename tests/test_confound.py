@@ -16,7 +16,7 @@ from lerobot_densetact.cli.simulate import (
 )
 from lerobot_densetact.constants import RECORDED_STATE_FEATURES, STATE_FEATURES
 from lerobot_densetact.errors import DenseTactError
-from lerobot_densetact.eval.baseline import confound_probe, pre_contact_features
+from lerobot_densetact.eval.baseline import PRE_CONTACT_FEATURES, confound_probe, pre_contact_features
 from lerobot_densetact.eval.metrics import pair_accuracy, pair_correct
 from lerobot_densetact.sim import World
 from lerobot_densetact.sim.materials import (
@@ -112,10 +112,10 @@ def test_simulate_records_the_interleaved_order_with_its_drift(tmp_path):
 
 def probe_data(rng, shift: float, n: int):
     labels = np.repeat(np.arange(4), n)
-    x = rng.normal(size=(4 * n, len(STATE_FEATURES)))
-    x[:, -6:] += (
-        shift * labels[:, None]
-    )  # wrench offsets that climb class by class, as in a blocked recording
+    # Free air: joints, currents and wrench offsets of a few 0.01; in a blocked recording the offsets climb
+    # class by class.
+    x = rng.normal(scale=0.05, size=(4 * n, len(STATE_FEATURES)))
+    x[:, -6:] += 0.05 * shift * labels[:, None]
     return x, labels
 
 
@@ -129,6 +129,18 @@ def test_the_pre_contact_probe_flags_a_drift_that_follows_the_classes_only():
     test_x, test_y = probe_data(rng, 0.0, 15)
     clean = confound_probe(train_x, train_y, test_x, test_y, k=5)
     assert not clean["confounded"]
+
+
+def test_the_probe_stands_aside_when_the_first_frames_already_grasp():
+    """Recordings trimmed to start at the grasp have no free-air frames: a probe there would read the stack."""
+    rng = np.random.default_rng(1)
+    train_x, train_y = probe_data(rng, 0.0, 40)
+    test_x, test_y = probe_data(rng, 0.0, 15)
+    fx = PRE_CONTACT_FEATURES.index("tactile_left.fx")
+    train_x[:, fx] += 1.4
+    test_x[:, fx] += 1.4
+    probe = confound_probe(train_x, train_y, test_x, test_y, k=5)
+    assert "skipped" in probe and not probe["confounded"] and "accuracy" not in probe
 
 
 def test_pre_contact_features_are_the_first_frames_by_name():

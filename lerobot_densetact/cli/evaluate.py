@@ -275,7 +275,9 @@ def _summary(results: dict) -> str:
     if "baseline" in results:
         line += f"; static-grasp kNN baseline {results['baseline']['accuracy']:.4f}"
     probe = results.get("confound_probe")
-    if probe:
+    if probe and "skipped" in probe:
+        line += f"; pre-contact confound probe skipped ({probe['skipped']})"
+    elif probe:
         verdict = "CONFOUNDED, see the warning" if probe["confounded"] else "at chance"
         line += f"; pre-contact confound probe {probe['accuracy']:.4f} ({verdict})"
     return line

@@ -46,11 +46,17 @@ def static_grasp_features(state: np.ndarray, names: list[str], n_frames: int = 5
     return state[lo:hi, cols].mean(axis=0)
 
 
+PRE_CONTACT_FEATURES = (*POSITION_FEATURES, *CURRENT_FEATURES, *WRENCH_FEATURES)
+# Above this normal force (a third of the paper's 1.4 N grasp stop) in most trials' first frames, they are
+# not free air: recordings trimmed to start at the grasp, as the paper's reference code trims its own.
+FREE_AIR_FORCE_N = 0.5
+
+
 def pre_contact_features(state: np.ndarray, names: list[str], n_frames: int = 5) -> np.ndarray:
     """Joints, motor currents and wrench averaged over a trial's first ``n_frames`` frames, while the
     gripper still idles open (the trial's first second, ``protocol``'s idle; closing starts after it): the
     confound probe's features."""
-    cols = [names.index(n) for n in (*POSITION_FEATURES, *CURRENT_FEATURES, *WRENCH_FEATURES)]
+    cols = [names.index(n) for n in PRE_CONTACT_FEATURES]
     return state[:n_frames, cols].mean(axis=0)
 
 
@@ -60,7 +66,17 @@ def confound_probe(
     """The kNN on pre-contact features, fitted on the training episodes and scored on the test episodes.
 
     ``confounded`` when the lower end of the accuracy's 95% Wilson interval is above chance, taken as the
-    test set's most frequent class (what always answering that class scores)."""
+    test set's most frequent class (what always answering that class scores). ``skipped``, and never
+    confounded, when most trials already press on something in their first frames (normal force above
+    ``FREE_AIR_FORCE_N``): those frames can know the stack."""
+    method = "kNN (k={k}) on joints + currents + wrench averaged over the trial's first frames"
+    fx = np.abs(np.concatenate([train_x, test_x])[:, PRE_CONTACT_FEATURES.index(WRENCH_FEATURES[0])])
+    if np.median(fx) >= FREE_AIR_FORCE_N:
+        return {
+            "method": method.format(k=k),
+            "skipped": f"the trials' first frames press with a median {np.median(fx):.2f} N: not free air",
+            "confounded": False,
+        }
     knn, k = fit_static_grasp_knn(np.asarray(train_x), np.asarray(train_y), k)
     test_y = np.asarray(test_y)
     predictions = knn.predict(np.asarray(test_x))
@@ -68,7 +84,7 @@ def confound_probe(
     lo, hi = wilson_interval(correct, n)
     chance = float(np.bincount(test_y).max() / n)
     return {
-        "method": f"kNN (k={k}) on joints + currents + wrench averaged over the trial's first frames",
+        "method": method.format(k=k),
         "accuracy": correct / n,
         "n_correct": correct,
         "n_episodes": n,
