@@ -102,7 +102,7 @@ def write_table(results: dict, out: Path) -> str:
     lines += [
         f"Recordings: {results['recordings']}. Window {WINDOW['n_frames']} x {WINDOW['frame_stride']}; "
         "test accuracy pooled over the split seeds, 95% Wilson; chance 0.25. The pre-contact probe is a kNN "
-        "on the trial's first 5 frames (gripper closing on air): above chance, it has learned the recording, "
+        "on the trial's first 5 frames (the gripper idling open): above chance, it has learned the recording, "
         "not the stack.",
         "",
         "| train -> test | what | seeds | test acc [95%] | 0 vs 1 | 1 vs 2 | 2 vs 3 |",
