@@ -568,18 +568,17 @@ def write_paper_table(results: dict, table: str, out: Path) -> str:
                 continue
             s = summary(rows)
             knn_rows = [knn_by_seed[r["split_seed"]] for r in rows if r["split_seed"] in knn_by_seed]
-            diffs = []
-            for a, b in PAIRS:
-                if len(knn_rows) != len(rows):
-                    diffs.append("-")
-                    continue
+            diffs = ["-"] * len(PAIRS)
+            if len(knn_rows) == len(rows):
                 labels, probs = pooled(rows)
                 knn_labels, knn_probs = pooled(knn_rows)
                 assert (labels == knn_labels).all(), "the kNN and the run scored different test trials"
-                mean, lo, hi = paired_difference(
-                    pair_correct(labels, probs, (a, b)), pair_correct(knn_labels, knn_probs, (a, b))
-                )
-                diffs.append(f"{mean:+.2f} [{lo:+.2f}, {hi:+.2f}]")
+                diffs = []
+                for pair in PAIRS:
+                    mean, lo, hi = paired_difference(
+                        pair_correct(labels, probs, pair), pair_correct(knn_labels, knn_probs, pair)
+                    )
+                    diffs.append(f"{mean:+.2f} [{lo:+.2f}, {hi:+.2f}]")
             pairs = " | ".join(_interval(*s["pairs"][f"{a}v{b}"]) for a, b in PAIRS)
             seeds = ",".join(str(r["split_seed"]) for r in rows)
             lines.append(

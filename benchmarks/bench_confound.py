@@ -40,20 +40,15 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 from bench_accuracy import RUNS, WINDOW, Data, _interval, knn_baseline, needs_flow, save, summary, train_one
+from sim_datasets import densetact
 
 ROOT = Path(__file__).resolve().parents[1]
 ROWS = ("blocked -> blocked", "blocked -> interleaved", "interleaved -> interleaved")
-
-
-def densetact(*args: str) -> None:
-    exe = Path(sys.executable).with_name("densetact")
-    subprocess.run([str(exe), *args], check=True)
 
 
 def record(root: Path, order: str, seed: int, args) -> Path:
@@ -172,34 +167,34 @@ def main() -> None:
     data_b = Data(blocked, state_only=args.state_only)
     data_i = Data(interleaved, state_only=args.state_only) if interleaved else None
     seeds = range(args.first_split_seed, args.first_split_seed + args.split_seeds)
-    plans = [(ROWS[0], data_b, data_b, False)]
+    # (row, training recording, the recording tested when it is the other one); each row's split per seed:
+    # the training recording's train and val episodes, the test episodes of the recording tested.
+    plans = [(ROWS[0], data_b, None)]
     if data_i is not None:
-        plans += [(ROWS[1], data_b, data_i, True), (ROWS[2], data_i, data_i, False)]
-    for row, train_data, test_data, crossed in plans:
+        plans += [(ROWS[1], data_b, data_i), (ROWS[2], data_i, None)]
+    splits = {
+        (row, seed): cross_split(train.resplit(seed), other.resplit(seed)) if other else train.resplit(seed)
+        for row, train, other in plans
+        for seed in seeds
+    }
+    for row, train, other in plans:
         entry = results["rows"].setdefault(row, {"static-grasp kNN": [], "pre-contact probe (kNN)": []})
         for seed in seeds:
-            train_split = train_data.resplit(seed)
-            split = cross_split(train_split, test_data.resplit(seed)) if crossed else train_split
-            other = test_data if crossed else None
+            split = splits[(row, seed)]
             entry["static-grasp kNN"].append(
-                {**knn_baseline(train_data, split, test_data=other), "split_seed": seed}
+                {**knn_baseline(train, split, test_data=other), "split_seed": seed}
             )
             entry["pre-contact probe (kNN)"].append(
-                {
-                    **knn_baseline(train_data, split, test_data=other, features="pre_contact"),
-                    "split_seed": seed,
-                }
+                {**knn_baseline(train, split, test_data=other, features="pre_contact"), "split_seed": seed}
             )
         write_table(results, out)
     for name in names:
-        for row, train_data, test_data, crossed in plans:
+        for row, train, other in plans:
             rows = results["rows"][row].setdefault(RUNS[name].description, [])
             for seed in seeds:
-                train_split = train_data.resplit(seed)
-                split = cross_split(train_split, test_data.resplit(seed)) if crossed else train_split
                 t0 = time.perf_counter()
-                r = train_one(train_data, RUNS[name], seed, split, args.steps, args.eval_every, [],
-                              test_data=test_data if crossed else None)  # fmt: skip
+                r = train_one(train, RUNS[name], seed, splits[(row, seed)], args.steps, args.eval_every, [],
+                              test_data=other)  # fmt: skip
                 r["wall_s"] = round(time.perf_counter() - t0, 1)
                 rows.append(r)
                 print(f"{row} {name} split seed {seed}: val {r['val_accuracy']:.3f} test {r['test_accuracy']:.3f}", flush=True)  # fmt: skip
