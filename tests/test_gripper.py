@@ -21,7 +21,7 @@ from lerobot_densetact.robots.densetact_gripper import (
     DenseTactGripperConfig,
     DenseTactSimConfig,
 )
-from lerobot_densetact.sim import simulate_trial
+from lerobot_densetact.sim import faults, simulate_trial
 from lerobot_densetact.teleoperators.rubbing import DenseTactRub, DenseTactRubConfig
 
 pytestmark = pytest.mark.lerobot_api
@@ -257,6 +257,21 @@ def test_a_silent_motor_is_named(tmp_path):
     seen = re.search(r"(\d+) packets served, (\d+) unanswered", str(error.value))
     assert seen and int(seen.group(2)) >= 1 and "plugged {0, 1, 3}" in str(error.value)
     robot.sim.close()
+
+
+def test_a_cable_pulled_between_a_timeout_and_its_retry_is_named(gripper):
+    """The race CI hit: a reply times out, the cable goes, and reopening the port for the retry is an I/O
+    error. It must reach the user as the lost port, with the fix, not as a bare OSError."""
+    gripper.sim.bus.line_fault = faults.LineFault(corrupt=False, period=1)  # every reply is lost
+    settle = gripper.backend.settle_bus
+
+    def pull_then_settle():
+        gripper.sim.bus.pull_cable()
+        settle()
+
+    gripper.backend.settle_bus = pull_then_settle
+    with pytest.raises(ConnectionError, match=r"serial port 'sim' is gone.*Plug it back in"):
+        gripper.get_observation()
 
 
 def test_a_camera_that_does_not_open_says_how_to_find_one():

@@ -458,11 +458,19 @@ class DenseTactGripper(Robot):
             try:
                 return transaction()
             except (OSError, IndexError) as e:  # OSError: ConnectionError, and pyserial's SerialException
-                if attempt == BUS_RETRIES or self._port_gone(e):
-                    tries = f" {attempt + 1} times" if attempt else ""
-                    raise ConnectionError(f"{what} failed{tries} ({e}). {self._diagnose(e)}") from e
+                failure: OSError | IndexError = e
+            tries = f" {attempt + 1} times" if attempt else ""
+            if attempt == BUS_RETRIES or self._port_gone(failure):
+                raise ConnectionError(
+                    f"{what} failed{tries} ({failure}). {self._diagnose(failure)}"
+                ) from failure
+            try:
                 self.backend.settle_bus()
                 drop_late_replies(self.bus)
+            except OSError as e:  # the cable went after the timeout: reopening the port is an I/O error
+                raise ConnectionError(
+                    f"{what} failed{tries} ({failure}), then reopening the port failed ({e}). {self._diagnose(e)}"
+                ) from e
         raise AssertionError("unreachable")
 
     def _port_gone(self, error: BaseException) -> bool:
@@ -590,8 +598,8 @@ class DenseTactGripper(Robot):
             try:
                 self.bus.disconnect(self.config.disable_torque_on_disconnect)
             # A motor with a latched fault refuses the torque-off write (0.6 raises RuntimeError, 0.7
-            # ConnectionError), as does a bus that no longer answers.
-            except (RuntimeError, ConnectionError) as e:
+            # ConnectionError), as does a bus that no longer answers; a pulled cable is an I/O error.
+            except (RuntimeError, OSError) as e:
                 logger.warning(f"Could not turn the torque off cleanly ({e}); closing the port anyway.")
                 close_port(self.bus)
             for cam in self.cameras.values():
