@@ -135,3 +135,52 @@ def test_the_training_dataset_is_known_by_its_fingerprint_not_its_name(root, che
         results["n_episodes"] == len(load_split(other)["train"])
         and results["dataset_fingerprint"] != results["trained_on"]["fingerprint"]
     )
+
+
+def test_a_recording_that_names_more_state_entries_is_read_by_name(root, checkpoint, tmp_path, capsys):
+    """A model trained on the paper release's 14 state entries runs on the gripper's 16 (its frame
+    intervals added), in whatever order the recording keeps them: the same trials, the same predictions."""
+    from fixtures.prepared import FixtureSpec, make_prepared_dataset
+
+    from lerobot_densetact.constants import RECORDED_STATE_FEATURES
+
+    assert load_policy(checkpoint)[0].config.state_feature_names == list(STATE_FEATURES)
+    wide_names = tuple(reversed(RECORDED_STATE_FEATURES))
+    wide = make_prepared_dataset(
+        tmp_path / "wide", FixtureSpec(episodes_per_class=3, frames=20, state_names=wide_names), "local/wide"
+    )
+    common = [f"--policy.path={checkpoint}", "--update_checkpoint=false", "--tsne=false"]
+    assert (
+        main(
+            [*common, "--dataset.repo_id=local/small", f"--dataset.root={root}", f"--output_dir={tmp_path}/a"]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [*common, "--dataset.repo_id=local/wide", f"--dataset.root={wide}", f"--output_dir={tmp_path}/b"]
+        )
+        == 0
+    )
+    narrow, widened = (json.loads((tmp_path / d / "results.json").read_text()) for d in "ab")
+    assert widened["episodes"] == narrow["episodes"] and widened["predictions"] == narrow["predictions"]
+    assert np.allclose(widened["probabilities"], narrow["probabilities"], atol=1e-5)
+    assert widened["baseline"]["predictions"] == narrow["baseline"]["predictions"]
+
+    short_names = tuple(n for n in RECORDED_STATE_FEATURES if n != "tactile_left.fz")
+    short = make_prepared_dataset(
+        tmp_path / "short",
+        FixtureSpec(episodes_per_class=3, frames=20, state_names=short_names),
+        "local/short",
+    )
+    with pytest.raises(SystemExit) as exit_info:
+        main(
+            [
+                *common,
+                "--dataset.repo_id=local/short",
+                f"--dataset.root={short}",
+                f"--output_dir={tmp_path}/c",
+            ]
+        )
+    assert exit_info.value.code == 2
+    assert "has no ['tactile_left.fz']" in capsys.readouterr().err

@@ -146,11 +146,20 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     def task_of(ep: int) -> str:
         return tasks[ep][0] if isinstance(tasks[ep], list) else tasks[ep]
 
+    state_columns = policy.state_columns(meta)
+
+    def model_inputs(arrays: dict) -> dict:
+        """The episode as the model reads it: its state entries by the names it was trained on."""
+        inputs = {k: arrays[k] for k in model_keys}
+        if state_columns is not None:
+            inputs[OBS_STATE] = inputs[OBS_STATE][:, state_columns]
+        return inputs
+
     labels, preds, probs_all, latents, test_grasp, test_early = [], [], [], [], [], []
     for ep in tqdm(episodes, desc=f"Evaluating {cfg.split} episodes", unit="episode"):
         arrays = reader.episode(ep)
         probs, latent = predict_episode(
-            policy, pre, {k: arrays[k] for k in model_keys}, task_of(ep), cfg.windows, cfg.batch_size
+            policy, pre, model_inputs(arrays), task_of(ep), cfg.windows, cfg.batch_size
         )
         labels.append(parse_task(task_of(ep)).layers)
         preds.append(int(probs.argmax()))
@@ -228,7 +237,13 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     val = sorted(int(e) for e in split.get("val", []))
     if cfg.update_checkpoint and val:
         results["settling"] = calibrate_detector(
-            policy, pre, reader, val, task_of, meta.fps, Path(cfg.policy.path)
+            policy,
+            pre,
+            lambda ep: model_inputs(reader.episode(ep)),
+            val,
+            task_of,
+            meta.fps,
+            Path(cfg.policy.path),
         )
     (out_dir / "results.json").write_text(json.dumps(results, indent=2))
     if cfg.update_checkpoint:
@@ -241,9 +256,10 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     return results
 
 
-def calibrate_detector(policy, preprocessor, reader, episodes, task_of, fps: float, checkpoint: Path) -> dict:
+def calibrate_detector(policy, preprocessor, read, episodes, task_of, fps: float, checkpoint: Path) -> dict:
     """Stream the ``episodes`` (the val split) through a :class:`LayerDetector` frame by frame, calibrate
-    when its estimate may be acted on, and write ``detector.json`` beside the checkpoint."""
+    when its estimate may be acted on, and write ``detector.json`` beside the checkpoint. ``read(ep)``
+    gives an episode's model inputs."""
     from dataclasses import asdict
 
     from lerobot.utils.constants import OBS_STATE
@@ -258,7 +274,7 @@ def calibrate_detector(policy, preprocessor, reader, episodes, task_of, fps: flo
 
     def val_episodes():
         for ep in tqdm(episodes, desc="Calibrating the streaming detector on val episodes", unit="episode"):
-            arrays = reader.episode(ep)
+            arrays = read(ep)
             flows = {s: arrays[FLOW_FEATURES[s]] for s in detector.sensors}
             state = arrays[OBS_STATE] if detector.uses_state else None
             yield flows, state, parse_task(task_of(ep)).layers

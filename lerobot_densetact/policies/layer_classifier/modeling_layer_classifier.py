@@ -333,13 +333,28 @@ class LayerClassifierPolicy(PreTrainedPolicy):
                 f"The dataset {meta.repo_id!r} has no {missing} feature, needed by inputs {cfg.inputs}."
             )
         trained = {k: v for k, v in (cfg.input_features or {}).items() if k in cfg.input_keys}
+        if self.state_columns(meta) is not None:  # read by name: its width may differ
+            trained.pop(OBS_STATE, None)
         check_inputs_match(trained, features, where=f"dataset {meta.repo_id!r}")
+
+    def state_columns(self, meta) -> list[int] | None:
+        """Where the trained model's ``observation.state`` entries sit in the dataset ``meta``'s, when the
+        dataset names them differently (more entries, as the gripper's 16 against the paper release's 14,
+        or another order); None when they are the same. The columns are picked before normalisation, so
+        the checkpoint's statistics meet the entries they were computed on."""
+        cfg = self.config
         names = list((meta.features.get(OBS_STATE) or {}).get("names") or [])
-        if cfg.uses_state and cfg.state_feature_names and list(cfg.state_feature_names) != names:
+        trained = list(cfg.state_feature_names or [])
+        if not (cfg.uses_state and trained) or trained == names:
+            return None
+        missing = [n for n in trained if n not in names]
+        if missing:
             raise DenseTactError(
-                f"observation.state of {meta.repo_id!r} is named {names}, the model was trained on "
-                f"{cfg.state_feature_names}."
+                f"observation.state of {meta.repo_id!r} has no {missing}: it is named {names}, and the model "
+                f"was trained on {trained}. Evaluate on a recording that has those entries, or train a model "
+                "on this one."
             )
+        return [names.index(n) for n in trained]
 
     def _select_input_features(self, features: dict[str, PolicyFeature]) -> None:
         """Keep the inputs this model reads (``validate_features`` names any that are missing); flow is
