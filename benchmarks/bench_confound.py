@@ -70,7 +70,7 @@ def record(root: Path, order: str, seed: int, args) -> Path:
         f"--dataset.repo_id=local/confound_{order}",
         f"--dataset.root={raw}",
         "--dataset.video=false",
-        "--dataset.overwrite=true",
+        "--resume=true",  # a recording made before (without --state-only, say) is kept, not recorded again
         *([f"--num_workers={args.workers}"] if args.workers else []),
     )
     if args.state_only:  # the kNNs read the recording itself
