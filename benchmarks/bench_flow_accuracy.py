@@ -8,7 +8,7 @@ paired bootstrap interval; "within" says whether its accuracy lies inside the re
 (the issue's rule for a real-time default). The cost of each method is measured here, side by side, on a
 simulated trial at the sensor's 1024x768 and at the recording's own size.
 
-    python benchmarks/bench_flow_accuracy.py --results benchmarks/results/accuracy_cloth40s_default.json \\
+    python benchmarks/bench_flow_accuracy.py --results benchmarks/results/accuracy_cloth40s_fast_lr3e-4.json:fast_lr3e-4 \\
         benchmarks/results/accuracy_cloth40s_dis.json benchmarks/results/accuracy_cloth40s_av1crf30.json \\
         --out benchmarks/results/accuracy_flow
 """
@@ -58,19 +58,23 @@ def correct_4class(rows: list[dict]) -> np.ndarray:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--results", nargs="+", type=Path, required=True, help="bench_accuracy .json files")
-    parser.add_argument("--run", default="default", help="the run compared in each file")
+    parser.add_argument(
+        "--results", nargs="+", required=True, help="bench_accuracy .json files, each FILE or FILE:RUN"
+    )
+    parser.add_argument("--run", default="default", help="the run compared, where a file names none")
     parser.add_argument("--timing-pairs", type=int, default=TIMING_PAIRS)
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "accuracy_flow"))
     args = parser.parse_args()
 
     variants = []
-    for path in args.results:
-        part = json.loads(path.read_text())
+    for given in args.results:
+        path, _, run = given.partition(":")
+        run = run or args.run
+        part = json.loads(Path(path).read_text())
         (ds,) = part["datasets"].values()
-        rows = sorted((r for r in ds["runs"] if r["run"] == args.run), key=lambda r: r["split_seed"])
+        rows = sorted((r for r in ds["runs"] if r["run"] == run), key=lambda r: r["split_seed"])
         if not rows:
-            raise SystemExit(f"{path} has no {args.run!r} run.")
+            raise SystemExit(f"{path} has no {run!r} run (it has {sorted({r['run'] for r in ds['runs']})}).")
         variants.append({"file": str(path), **describe(Path(ds["root"])), "rows": rows})
     ref = variants[0]
     for v in variants[1:]:
@@ -106,7 +110,7 @@ def main() -> None:
         "",
         f"Written by `python {' '.join(sys.argv)}`",
         "",
-        f"Trials: {ref['trials']}. Model: bench_accuracy's {args.run!r} run, split seeds "
+        f"Trials: {ref['trials']}. Model: bench_accuracy's {', '.join(sorted({v['rows'][0]['run'] for v in variants}))} run, split seeds "
         f"{[r['split_seed'] for r in ref['rows']]}, test accuracy pooled over them (95% Wilson). "
         f'"- reference": the difference from the first row on the same test trials, with a 95% paired bootstrap '
         f'interval. "within": the accuracy lies inside the first row\'s interval [{ref_lo:.2f}, {ref_hi:.2f}]. '
@@ -117,7 +121,7 @@ def main() -> None:
         "2 vs 3 | 4-class - reference | 0v1 - reference | 2v3 - reference | within |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    results = {"trials": ref["trials"], "run": args.run, "cost_ms_per_pair": cost, "variants": []}
+    results = {"trials": ref["trials"], "cost_ms_per_pair": cost, "variants": []}
     for v in variants:
         s = summary(v["rows"])
         labels, probs = pooled(v["rows"])
@@ -140,6 +144,7 @@ def main() -> None:
         results["variants"].append(
             {
                 "file": v["file"],
+                "run": v["rows"][0]["run"],
                 "method": v["method"],
                 "frames": v["frames"],
                 "accuracy": s["accuracy"],
