@@ -166,6 +166,14 @@ def test_a_recording_that_names_more_state_entries_is_read_by_name(root, checkpo
     assert widened["episodes"] == narrow["episodes"] and widened["predictions"] == narrow["predictions"]
     assert np.allclose(widened["probabilities"], narrow["probabilities"], atol=1e-5)
     assert widened["baseline"]["predictions"] == narrow["baseline"]["predictions"]
+    # Training the checkpoint on it (lerobot-train --policy.path=...) would resize its input: refused.
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from lerobot_densetact.policies.layer_classifier import LayerClassifierPolicy
+
+    config = load_policy(checkpoint)[0].config
+    with pytest.raises(DenseTactError, match="training on it would change the model's inputs"):
+        LayerClassifierPolicy(config, dataset_meta=LeRobotDatasetMetadata("local/wide", root=wide))
 
     short_names = tuple(n for n in RECORDED_STATE_FEATURES if n != "tactile_left.fz")
     short = make_prepared_dataset(

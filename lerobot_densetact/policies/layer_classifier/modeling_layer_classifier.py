@@ -315,8 +315,8 @@ class LayerClassifierPolicy(PreTrainedPolicy):
     # ---- dataset adoption -------------------------------------------------------------------------
     def check_dataset(self, meta) -> None:
         """A DenseTactError when the dataset ``meta`` cannot feed this model: a feature it reads is missing
-        (flow: the dataset was not prepared), has another shape than the trained model's, or the state is
-        named differently. lerobot-train (through :meth:`adopt_dataset`) and ``densetact evaluate`` both
+        (flow: the dataset was not prepared), has another shape than the trained model's, or the state lacks
+        an entry the model reads. lerobot-train (through :meth:`adopt_dataset`) and ``densetact evaluate`` both
         ask this one question."""
         from lerobot.utils.feature_utils import dataset_to_policy_features
 
@@ -373,6 +373,15 @@ class LayerClassifierPolicy(PreTrainedPolicy):
 
         cfg = self.config
         self.check_dataset(meta)
+        if (
+            self.state_columns(meta) is not None
+        ):  # evaluate picks the columns; training would resize the model
+            raise DenseTactError(
+                f"observation.state of {meta.repo_id!r} is named {meta.features[OBS_STATE]['names']}, and this "
+                f"model was trained on {cfg.state_feature_names}: training on it would change the model's "
+                "inputs. Train a new model on this dataset, or evaluate this one with `densetact evaluate`, "
+                "which reads the entries by name."
+            )
         self._select_input_features(dataset_to_policy_features(meta.features))
         names = list((meta.features.get(OBS_STATE) or {}).get("names") or [])
         if names:
