@@ -51,7 +51,7 @@ from lerobot_densetact.tactile.fov import fov_fpath
 
 from .backend import make_backend
 from .config_densetact_gripper import SIM_PORT, DenseTactGripperConfig
-from .driver import CURRENT_BASED_POSITION, MotorsBus, close_port, drop_late_replies
+from .driver import CURRENT_BASED_POSITION, PORT_ERRORS, MotorsBus, close_port, drop_late_replies
 
 logger = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -457,8 +457,8 @@ class DenseTactGripper(Robot):
         for attempt in range(BUS_RETRIES + 1):
             try:
                 return transaction()
-            except (OSError, IndexError) as e:  # OSError: ConnectionError, and pyserial's SerialException
-                failure: OSError | IndexError = e
+            except (*PORT_ERRORS, IndexError) as e:  # OSError: ConnectionError, pyserial's SerialException
+                failure: BaseException = e
             tries = f" {attempt + 1} times" if attempt else ""
             if attempt == BUS_RETRIES or self._port_gone(failure):
                 raise ConnectionError(
@@ -467,9 +467,9 @@ class DenseTactGripper(Robot):
             try:
                 self.backend.settle_bus()
                 drop_late_replies(self.bus)
-            except OSError as e:  # the cable went after the timeout: reopening the port is an I/O error
+            except PORT_ERRORS as e:  # the cable went after the timeout: flushing or reopening the port fails
                 raise ConnectionError(
-                    f"{what} failed{tries} ({failure}), then reopening the port failed ({e}). {self._diagnose(e)}"
+                    f"{what} failed{tries} ({failure}), then clearing the port for a retry failed ({e}). {self._diagnose(e)}"
                 ) from e
         raise AssertionError("unreachable")
 
@@ -598,8 +598,8 @@ class DenseTactGripper(Robot):
             try:
                 self.bus.disconnect(self.config.disable_torque_on_disconnect)
             # A motor with a latched fault refuses the torque-off write (0.6 raises RuntimeError, 0.7
-            # ConnectionError), as does a bus that no longer answers; a pulled cable is an I/O error.
-            except (RuntimeError, OSError) as e:
+            # ConnectionError), as does a bus that no longer answers; a pulled cable fails with PORT_ERRORS.
+            except (RuntimeError, *PORT_ERRORS) as e:
                 logger.warning(f"Could not turn the torque off cleanly ({e}); closing the port anyway.")
                 close_port(self.bus)
             for cam in self.cameras.values():

@@ -10,6 +10,7 @@ and the read and write calls are the same in both. Two things differ, and the fu
 
 from __future__ import annotations
 
+import termios
 from typing import Any
 
 try:
@@ -17,7 +18,12 @@ try:
 except ImportError:  # LeRobot 0.6
     from lerobot.motors.dynamixel import DynamixelMotorsBus as MotorsBus
 
-__all__ = ["MotorsBus", "close_port", "drop_late_replies"]
+__all__ = ["PORT_ERRORS", "MotorsBus", "close_port", "drop_late_replies"]
+
+# What a serial port that went away raises: an OSError from the reads and writes of either driver, and from
+# pyserial's flush (0.6's ``clearPort`` before the torque-off, :func:`drop_late_replies`) a termios.error,
+# which is not an OSError.
+PORT_ERRORS: tuple[type[BaseException], ...] = (OSError, termios.error)
 
 # Operating_Mode 5 of the X series: current-based position control, the position loop with a current limit
 # (ROBOTIS e-Manual, XL330-M288, address 11).
