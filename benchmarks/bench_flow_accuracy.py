@@ -26,7 +26,7 @@ import numpy as np
 from bench_accuracy import PAIRS, _interval, paired_difference, pooled, save, summary
 from bench_flow import active_frames, sim_trial, time_method
 
-from lerobot_densetact.eval.metrics import pair_correct, wilson_interval
+from lerobot_densetact.eval.metrics import pair_correct
 from lerobot_densetact.tactile.flow import FLOW_METHODS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -148,7 +148,7 @@ def main() -> None:
                 "method": v["method"],
                 "frames": v["frames"],
                 "accuracy": s["accuracy"],
-                "wilson95": list(wilson_interval(s["correct"], s["n"])),
+                "wilson95": list(s["wilson95"]),
                 "pairs": s["pairs"],
                 "minus_reference": {"4class": d4, **dpairs},
                 "within_reference_interval": within,

@@ -456,21 +456,15 @@ class DenseTactGripper(Robot):
         """
         for attempt in range(BUS_RETRIES + 1):
             try:
+                # A cable pulled after the timeout makes the flush fail: that error is then the one reported.
+                if attempt:
+                    self.backend.settle_bus()
+                    drop_late_replies(self.bus)
                 return transaction()
             except (*PORT_ERRORS, IndexError) as e:  # OSError: ConnectionError, pyserial's SerialException
-                failure: BaseException = e
-            tries = f" {attempt + 1} times" if attempt else ""
-            if attempt == BUS_RETRIES or self._port_gone(failure):
-                raise ConnectionError(
-                    f"{what} failed{tries} ({failure}). {self._diagnose(failure)}"
-                ) from failure
-            try:
-                self.backend.settle_bus()
-                drop_late_replies(self.bus)
-            except PORT_ERRORS as e:  # the cable went after the timeout: flushing or reopening the port fails
-                raise ConnectionError(
-                    f"{what} failed{tries} ({failure}), then clearing the port for a retry failed ({e}). {self._diagnose(e)}"
-                ) from e
+                if attempt == BUS_RETRIES or self._port_gone(e):
+                    tries = f" {attempt + 1} times" if attempt else ""
+                    raise ConnectionError(f"{what} failed{tries} ({e}). {self._diagnose(e)}") from e
         raise AssertionError("unreachable")
 
     def _port_gone(self, error: BaseException) -> bool:
