@@ -2,6 +2,8 @@
 simulated parts recorded apart and merged.
 """
 
+import contextlib
+import dataclasses
 import json
 import os
 import re
@@ -51,23 +53,52 @@ def torchrun(nproc: int, *cmd: str) -> list[str]:
     ]
 
 
-def run(cmd: list[str], timeout: int = 300) -> str:
-    """Run ``cmd`` in a session of its own: on a timeout the whole group goes, or torchrun's ranks would
-    outlive it (a hung rank did)."""
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
-    )
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, err = proc.communicate()
-        pytest.fail(f"{' '.join(cmd[:3])} ... did not finish in {timeout} s:\n{(out + err)[-6000:]}")
-    log = out + err
+@dataclasses.dataclass
+class Run:
+    log: str
+    # Killed after it logged "End of training" and had its checkpoint saved, because a rank did not exit.
+    hung_at_exit: bool = False
+
+
+def run(cmd: list[str], log_file: Path, timeout: int = 300, exit_grace: int = 60) -> Run:
+    """Run ``cmd`` with its output in ``log_file``; fail if it fails or does not finish in ``timeout`` s.
+
+    A run that logged "End of training" but is still alive ``exit_grace`` s later is killed and returned with
+    ``hung_at_exit``. That is a PyTorch teardown deadlock, not the plugin's (see
+    ``test_torchrun_trains_on_two_ranks_and_the_checkpoint_predicts``).
+
+    torchrun starts each rank in a session of its own, so killing torchrun's process group leaves a hung
+    rank alive, holding the test's output pipes open; the wait for them then never returned, and CI hung
+    until its own limit (it did, on LeRobot 0.6.1). The ranks are found as torchrun's descendants instead,
+    and first get SIGABRT, on which Python's faulthandler prints where each thread was into the log."""
+    import psutil  # accelerate's dependency, so lerobot-train's
+
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONFAULTHANDLER": "1"}
+    with log_file.open("w") as sink:
+        proc = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT, text=True, env=env)
+        deadline, ended = time.monotonic() + timeout, None
+        while proc.poll() is None and time.monotonic() < deadline:
+            if ended is None and "End of training" in log_file.read_text(errors="replace"):
+                ended = time.monotonic()
+            if ended is not None and time.monotonic() > ended + exit_grace:
+                break
+            time.sleep(0.5)
+        if proc.poll() is None:
+            tree = [*psutil.Process(proc.pid).children(recursive=True), psutil.Process(proc.pid)]
+            for sig in (signal.SIGABRT, signal.SIGKILL):
+                for p in tree:
+                    with contextlib.suppress(psutil.NoSuchProcess):
+                        p.send_signal(sig)
+                time.sleep(3)
+            proc.wait(timeout=30)
+            log = log_file.read_text(errors="replace")
+            if ended is not None:
+                return Run(log, hung_at_exit=True)
+            pytest.fail(f"{' '.join(cmd[:3])} ... did not finish in {timeout} s:\n{log[-12000:]}")
+    log = log_file.read_text(errors="replace")
     if proc.returncode != 0:
         pytest.fail(f"{' '.join(cmd[:3])} ... failed ({proc.returncode}):\n{log[-6000:]}")
-    return log
+    return Run(log)
 
 
 # ---- training on two processes ------------------------------------------------------------------------
@@ -90,7 +121,8 @@ def test_torchrun_trains_on_two_ranks_and_the_checkpoint_predicts(small_dataset,
         "--num_workers=0",
         "--log_freq=1",
     )
-    log = run(torchrun(2, *train))
+    result = run(torchrun(2, *train), tmp_path / "torchrun.log")
+    log = result.log
     # Both releases log the global batch, batch_size times the processes, and count both ranks' samples.
     assert int(re.search(r"effective batch size: (\d+)", log)[1]) == 2 * batch_size
     assert re.search(rf"step:2 smpl:{2 * 2 * batch_size}\b", log), log[-3000:]
@@ -103,6 +135,14 @@ def test_torchrun_trains_on_two_ranks_and_the_checkpoint_predicts(small_dataset,
     probs = policy.predict_layers(batch)
     assert probs.shape == (len(split["test"]), 4)
     assert torch.allclose(probs.sum(-1), torch.ones(len(split["test"])), atol=1e-5)
+    if result.hung_at_exit:
+        # A rank whose train() had returned, stuck freeing DDP's reducer: its gloo process group's destructor
+        # joins a worker thread while holding the GIL, and that thread needs the GIL to free the last
+        # collective's tensors (pytorch/pytorch#56297). 2 runs in 12 hung so on LeRobot 0.6.1
+        # (torch 2.11) with the output piped.
+        returned = r"[Tt]hread 0x[0-9a-f]+ \(most recent call first\):\n\s+File .+ in wrapper_inner\n"
+        assert re.search(returned, log), f"a rank hung before train() returned:\n{log[-6000:]}"
+        pytest.xfail("trained and saved, then a rank hung in PyTorch's gloo teardown (docs/scale.md)")
 
 
 def test_every_batch_reports_the_same_metrics(small_dataset):
@@ -320,7 +360,8 @@ def merged_parts(tmp_path_factory) -> tuple[Path, dict[str, Path]]:
             "--operation.type=merge",
             f"--operation.repo_ids=[{','.join(f'local/{name}' for name in parts)}]",
             f"--operation.roots=[{','.join(str(root) for root in parts.values())}]",
-        ]
+        ],
+        base / "merge.log",
     )
     return merged, parts
 

@@ -1,6 +1,7 @@
 """`densetact simulate` with two workers, stopped by Ctrl-C or killed: nothing finished is lost, no worker
 outlives the command, and `--resume=true` records exactly the trials an uninterrupted run would have."""
 
+import contextlib
 import dataclasses
 import os
 import signal
@@ -73,8 +74,9 @@ def start_and_wait_for_a_finished_trial(root: Path) -> subprocess.Popen:
     deadline = time.monotonic() + 300
     while not any((p / "meta" / "info.json").is_file() for p in parts.glob("trial_*[0-9]")):
         if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            out, err = proc.communicate()
+            with contextlib.suppress(ProcessLookupError):  # the workers too: they hold the output pipes
+                os.killpg(proc.pid, signal.SIGKILL)
+            out, err = proc.communicate(timeout=60)
             pytest.fail(f"no trial finished (exit {proc.returncode}):\n{out[-2000:]}\n{err[-4000:]}")
         time.sleep(0.1)
     return proc
