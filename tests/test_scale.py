@@ -128,6 +128,7 @@ def test_torchrun_trains_on_two_ranks_and_the_checkpoint_predicts(small_dataset,
     assert re.search(rf"step:2 smpl:{2 * 2 * batch_size}\b", log), log[-3000:]
 
     model_dir = out / "checkpoints" / "last" / "pretrained_model"
+    assert (model_dir / "README.md").is_file()
     policy, pre = load_policy(model_dir)
     split = json.loads((small_dataset / "meta" / "split.json").read_text())
     assert policy.config.train_episodes == split["train"]
@@ -159,6 +160,49 @@ def test_every_batch_reports_the_same_metrics(small_dataset):
     empty = policy(load_windows(small_dataset, TINY["n_frames"], episodes=split["test"][:2]))[1]
     assert empty["n_samples"] == 0 and full["n_samples"] == 2
     assert list(empty) == list(full)
+
+
+def fork_ranks(fn, *args, timeout: int = 120) -> None:
+    """Run ``fn(rank, 2, port, *args)`` on two forked ranks. Forked, not launched: the ranks inherit this
+    process's imports, which take 20 times longer than the checks. A fork of a threaded process can
+    deadlock, hence the deadline."""
+    import torch.multiprocessing as mp
+
+    ranks = mp.start_processes(fn, args=(2, free_port(), *args), nprocs=2, join=False, start_method="fork")
+    deadline = time.monotonic() + timeout
+    while not ranks.join(timeout=1):
+        if time.monotonic() > deadline:
+            for process in ranks.processes:
+                process.kill()
+            pytest.fail(f"the forked ranks of {fn.__name__} did not finish in {timeout} s")
+
+
+def _save_rank(rank: int, world: int, port: int, root: str, out: str) -> None:
+    """Save the policy as LeRobot 0.7's checkpoint does under DDP: on every rank, each into its own folder
+    here so that what each rank wrote can be told apart."""
+    import torch.distributed as dist
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig, LayerClassifierPolicy
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    meta = LeRobotDatasetMetadata("local/small", root=root)
+    policy = LayerClassifierPolicy(LayerClassifierConfig(device="cpu", **TINY), dataset_meta=meta)
+    policy.save_pretrained(Path(out) / f"rank{rank}")
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+@pytest.mark.lerobot_api
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded:DeprecationWarning")
+def test_only_rank_0_writes_the_model_card(small_dataset, tmp_path):
+    """LeRobot 0.7 calls ``save_pretrained`` on every rank, and only rank 0 may write. A second rank writing
+    the model card read ``train_config.json`` while rank 0 wrote it, and crashed the run on a half-written
+    file (CI, LeRobot 0.7.1)."""
+    fork_ranks(_save_rank, str(small_dataset), str(tmp_path))
+    assert (tmp_path / "rank0" / "README.md").is_file()
+    assert not (tmp_path / "rank1" / "README.md").exists()
 
 
 def _fsdp_rank(rank: int, world: int, port: int, root: str, out: str) -> None:
@@ -222,24 +266,8 @@ def test_predict_layers_and_embed_run_on_the_sharded_policy(small_dataset, tmp_p
     embed gather its parameters once LeRobot registers them from ``_fsdp_forward_methods``, and give the
     unsharded results."""
     pytest.importorskip("lerobot.distributed", reason="LeRobot 0.6 has no sharded training of its own")
-    import torch.multiprocessing as mp
-
     out = tmp_path / "fsdp.json"
-    # Forked, not launched: the ranks inherit this process's imports, which take 20 times longer than the
-    # check. A fork of a threaded process can deadlock, hence the deadline.
-    ranks = mp.start_processes(
-        _fsdp_rank,
-        args=(2, free_port(), str(small_dataset), str(out)),
-        nprocs=2,
-        join=False,
-        start_method="fork",
-    )
-    deadline = time.monotonic() + 120
-    while not ranks.join(timeout=1):
-        if time.monotonic() > deadline:
-            for process in ranks.processes:
-                process.kill()
-            pytest.fail("the forked FSDP ranks did not finish in 120 s")
+    fork_ranks(_fsdp_rank, str(small_dataset), str(out))
     results = json.loads(out.read_text())
     # Unregistered, both crash where the root holds parameters; registered, both run.
     assert set(results["TransformerEncoderLayer"]["unregistered"].values()) == {"mixed Tensor/DTensor"}
