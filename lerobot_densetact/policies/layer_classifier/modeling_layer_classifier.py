@@ -480,7 +480,8 @@ class LayerClassifierPolicy(PreTrainedPolicy):
     def _save_pretrained(self, save_directory: Path, *args, **kwargs) -> None:
         # Forwarded as given: LeRobot 0.6 passes an optional gathered state_dict, 0.7 gathers it itself.
         super()._save_pretrained(save_directory, *args, **kwargs)
-        if torch.distributed.is_initialized() and torch.distributed.get_rank() != 0:
+        dist = torch.distributed
+        if dist.is_available() and dist.is_initialized() and dist.get_rank() != 0:
             # LeRobot 0.7 saves on every rank and writes on rank 0 only. A second rank writing the card
             # read train_config.json while rank 0 was writing it, and crashed the run on the half file.
             return
