@@ -188,6 +188,34 @@ def test_missing_root_and_unknown_method(tmp_path):
         prepare(PrepareConfig(DatasetRef("local/nothing", tmp_path / "nothing"), method="optical_magic"))
 
 
+def test_ctrl_c_during_the_flow_leaves_no_half_dataset_and_no_traceback(
+    prepared, tmp_path, monkeypatch, capsys
+):
+    """Ctrl-C lands as KeyboardInterrupt wherever the main process is: here in the third frame pair's flow.
+    The half-written output goes, the recording stays as it was, and the command exits 130 with one line."""
+    from lerobot_densetact.cli.prepare import main
+    from lerobot_densetact.tactile.flow import FlowComputer
+
+    recorded, _ = prepared
+    before = {p: p.stat().st_mtime_ns for p in recorded.rglob("*")}
+    dense, calls = FlowComputer.dense, []
+
+    def interrupted(self, *args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return dense(self, *args)
+
+    monkeypatch.setattr(FlowComputer, "dense", interrupted)
+    out = tmp_path / "out"
+    argv = ["--dataset.repo_id=local/rec", f"--dataset.root={recorded}", f"--output.root={out}"]
+    assert main([*argv, f"--method={METHOD}", "--num_workers=1", "--progress=false"]) == 130
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "densetact prepare: interrupted"
+    assert not out.exists()
+    assert {p: p.stat().st_mtime_ns for p in recorded.rglob("*")} == before
+
+
 def test_dataset_without_tactile_cameras_lists_its_features(tmp_path):
     from lerobot.datasets import LeRobotDataset
 

@@ -14,6 +14,7 @@ from draccus.utils import ParsingError
 from lerobot_densetact.errors import DenseTactError
 
 EXIT_BAD_INPUT = 2  # as argparse exits on a bad flag
+EXIT_INTERRUPTED = 130  # what a shell reports for a command stopped by Ctrl-C
 
 
 def run_command(
@@ -28,7 +29,8 @@ def run_command(
 
     A :class:`DenseTactError` (raised while parsing, in a config's ``__post_init__``, or by the command)
     becomes one line on stderr, ``densetact <name>: error: <what is wrong and how to fix it>``, and exit
-    status 2: the message is the help, a traceback would bury it."""
+    status 2: the message is the help, a traceback would bury it. Ctrl-C is exit status 130 with one line,
+    after whatever the command itself said about what it kept."""
     logging.basicConfig(level=log_level, format="%(levelname)s %(message)s")
     try:
         cfg = draccus.parse(config_class=config_class, args=sys.argv[1:] if argv is None else argv)
@@ -36,6 +38,9 @@ def run_command(
     except (DenseTactError, ParsingError) as err:
         print(f"densetact {name}: error: {_reason(err)}", file=sys.stderr)
         raise SystemExit(EXIT_BAD_INPUT) from None
+    except KeyboardInterrupt:
+        print(f"densetact {name}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     if summary is not None:
         print(summary(result))
     return 0

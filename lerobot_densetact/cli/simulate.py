@@ -70,7 +70,6 @@ RUN_FILE = "run.json"
 # merge costs (trials) x (file size): with LeRobot's 100 MB files, 7 of the 18 minutes of 160 image-holding
 # trials at 128x96 (7.5 MB a trial). Files of a few trials keep the merge linear in the trials.
 MERGE_DATA_FILE_MB = 20
-EXIT_INTERRUPTED = 130  # what a shell reports for a command stopped by Ctrl-C
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 _TRIAL_DIR = re.compile(r"trial_L(\d+)_E(\d+)$")
 ORDERS = ("blocked", "interleaved")
@@ -598,7 +597,4 @@ def _record_in_parallel(
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        return run_command("simulate", SimulateConfig, simulate, argv, log_level=logging.WARNING)
-    except KeyboardInterrupt:  # `simulate` has said what it kept and how to go on; a traceback would bury it
-        return EXIT_INTERRUPTED
+    return run_command("simulate", SimulateConfig, simulate, argv, log_level=logging.WARNING)
