@@ -22,7 +22,7 @@ from lerobot_densetact.data.split import load_split
 from lerobot_densetact.detector import LayerDetector, Settling
 from lerobot_densetact.detector.settling import calibrate_settling, stream_episode, write_calibration
 from lerobot_densetact.errors import DenseTactError
-from lerobot_densetact.eval.predict import window
+from lerobot_densetact.eval.predict import predict_episode, window
 from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
 from lerobot_densetact.tactile.flow import FlowComputer, rescale_to_interval
 
@@ -77,6 +77,19 @@ def test_each_estimate_is_the_classifier_on_the_window_seen_so_far(policy_and_pr
     detector.reset()
     first = detector.update_flow(_flows(episode, 0), episode[OBS_STATE][0])
     np.testing.assert_allclose(first.probabilities, _model_on(policy, pre, episode, 0, 1), atol=1e-5)
+
+
+def test_evaluate_scores_what_the_detector_holds_when_the_trial_ends(policy_and_pre, episode):
+    """`densetact evaluate`'s default window is the detector's answer at the trial's last frame; `first` is
+    its answer once the first window is full."""
+    policy, pre = policy_and_pre
+    flows = {s: episode[FLOW_FEATURES[s]] for s in TACTILE_SENSORS}
+    streamed, first_full = stream_episode(LayerDetector(policy, pre), flows, episode[OBS_STATE])
+    assert not np.allclose(streamed[-1], streamed[first_full - 1], atol=1e-4)  # two different answers
+    last, _ = predict_episode(policy, pre, episode, "", "last")
+    np.testing.assert_allclose(last.numpy(), streamed[-1], atol=1e-5)
+    first, _ = predict_episode(policy, pre, episode, "", "first")
+    np.testing.assert_allclose(first.numpy(), streamed[first_full - 1], atol=1e-5)
 
 
 def _observation(images, state, names):

@@ -50,7 +50,9 @@ def test_evaluate_writes_results_figures_and_card(root, checkpoint, tmp_path):
     assert probe["confounded"] == (probe["accuracy_interval"][0] > probe["chance"])
     # The checkpoint now carries the accuracy.
     assert json.loads((ckpt / "test_results.json").read_text())["accuracy"] == results["accuracy"]
-    assert "Test accuracy: **" in (ckpt / "README.md").read_text()
+    card = (ckpt / "README.md").read_text()
+    assert "Test accuracy: **" in card and "from the window that ends at its last frame" in card
+    assert results["windows"] == "last"  # the default: the detector's answer at the trial's end
     # Averaged windows give one prediction per episode too.
     assert main(argv + ["--windows=all", "--tsne=false", "--update_checkpoint=false"]) == 0
 

@@ -3,8 +3,9 @@
     densetact evaluate --policy.path=outputs/train/.../checkpoints/last/pretrained_model \\
         --dataset.repo_id=me/cloth_flow --dataset.root=data/cloth_flow
 
-On the ``test`` split of ``meta/split.json``: one prediction per episode (the window from frame 0, or
-``--windows=all`` to average windows), accuracy, per-class accuracy, confusion matrix and t-SNE PNGs, a
+On the ``test`` split of ``meta/split.json``: one prediction per episode (the window that ends at its last
+frame, as the streaming detector holds it when the trial ends; ``--windows=first`` for the window from
+frame 0, ``--windows=all`` to average windows), accuracy, per-class accuracy, confusion matrix and t-SNE PNGs, a
 static-grasp kNN baseline and the pre-contact confound probe, which warns when the recording order may be
 what the model measures (:mod:`lerobot_densetact.eval.baseline`), ``results.json``; the checkpoint gets
 ``test_results.json`` and an updated model card, which ``--push_to_hub=true --repo_id=me/layer_classifier``
@@ -40,8 +41,9 @@ class EvaluateConfig:
     output_dir: str | None = None
     # Which split of meta/split.json to evaluate on.
     split: str = "test"
-    # `first`: the window from frame 0 of each episode; `all`: average of windows every n_frames/2 frames.
-    windows: str = "first"
+    # `last`: the window ending at each episode's last frame (the streaming detector's at the trial's end);
+    # `first`: the window from frame 0; `all`: the average of windows every n_frames/2 frames.
+    windows: str = "last"
     batch_size: int = 4
     # Neighbours of the static-grasp kNN baseline, and the frames before the rub it averages.
     knn_k: int = 5
@@ -178,7 +180,7 @@ def evaluate(cfg: EvaluateConfig) -> dict:
         "policy_path": str(cfg.policy.path),
         "split": cfg.split,
         "windows": cfg.windows,
-        "window": {"n_frames": model_cfg.n_frames, "frame_stride": model_cfg.frame_stride, "start": 0},
+        "window": {"n_frames": model_cfg.n_frames, "frame_stride": model_cfg.frame_stride},
         "episodes": episodes,
         "labels": labels,
         "predictions": preds,

@@ -9,7 +9,8 @@ pass per sensor plus one head pass, whatever the window's length.
 The window is the one the classifier was trained and evaluated on: ``n_frames`` frames ``frame_stride``
 apart, starting at the trial's frame 0 while the trial is younger than a window (frames not seen yet are
 padding, exactly as at the end of a short episode), then the most recent full window. The estimate at the
-end of the first window is therefore the one ``densetact evaluate`` scores.
+trial's last frame is therefore the one ``densetact evaluate`` scores (``--windows=last``, its default), and
+the estimate at the end of the first window the one ``--windows=first`` scores.
 
 Beside the classifier, a :class:`~lerobot_densetact.detector.change.ChangeDetector` watches the tactile
 frames and how far the proximal joints have closed, for the stack changing mid-rub. Once it has, ``LayerEstimate.changed`` says so and the estimate

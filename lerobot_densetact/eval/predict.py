@@ -1,8 +1,12 @@
 """One prediction per episode from a trained classifier, with LeRobot's window layout.
 
-By default the prediction comes from the window that starts at the episode's frame 0 (the grasp and the
-rub, as in the paper, where a trial is one window); ``windows="all"`` averages the class probabilities of
-windows starting every ``n_frames // 2`` frames instead.
+By default (``windows="last"``) the prediction comes from the window that ends at the episode's last
+frame: what the streaming detector (``detector.LayerDetector``) holds when the trial ends, so what a
+pipeline that asks after the rub gets. It sees the whole rub, and on the decision-time curve
+(docs/classifier.md) the accuracy was still rising at the rub's end. ``windows="first"`` is the window from
+frame 0 (the grasp and the start of the rub, as in the paper, where a trial is one window; and what
+``benchmarks/bench_accuracy.py`` scores); ``windows="all"`` averages the class probabilities of windows
+starting every ``n_frames // 2`` frames.
 """
 
 from __future__ import annotations
@@ -10,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-WINDOWS = ("first", "all")
+WINDOWS = ("last", "first", "all")
 
 
 def window(arrays: dict[str, np.ndarray], start: int, n_frames: int, stride: int) -> dict[str, torch.Tensor]:
@@ -27,8 +31,11 @@ def window(arrays: dict[str, np.ndarray], start: int, n_frames: int, stride: int
     return out
 
 
-def window_starts(length: int, config, windows: str = "first") -> list[int]:
-    """Where the windows of an episode of ``length`` frames start."""
+def window_starts(length: int, config, windows: str = "last") -> list[int]:
+    """Where the windows of an episode of ``length`` frames start. An episode shorter than a window has one,
+    from frame 0, padded."""
+    if windows == "last":
+        return [max(0, length - config.window_span)]
     if windows == "first":
         return [0]
     hop = max(1, config.n_frames // 2)
@@ -41,7 +48,7 @@ def predict_episode(
     preprocessor,
     arrays: dict[str, np.ndarray],
     task: str,
-    windows: str = "first",
+    windows: str = "last",
     batch_size: int = 4,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The class probabilities (4,) and the latent (embed_dim,) of one episode, averaged over its windows.

@@ -26,6 +26,12 @@ RESULTS_FILE = "test_results.json"
 CARD_FILE = "README.md"
 # What LeRobot's own model pushes upload from a saved model: weights, configs, processors, the card.
 UPLOAD_PATTERNS = ["*.safetensors", "*.json", "*.yaml", "*.md"]
+# How `densetact evaluate --windows=...` turned an episode into its one prediction.
+EVALUATED_WINDOWS = {
+    "last": ", from the window that ends at its last frame (the streaming detector's answer at the trial's end)",
+    "first": ", from the window that starts at its frame 0",
+    "all": ", the mean of windows every n_frames/2 frames",
+}
 
 
 def make_model_card(
@@ -116,7 +122,7 @@ def make_model_card(
         lines.append(
             f"- Test accuracy: **{acc:.4f}**, {interval} ({n_correct} of {n} test episodes of "
             f"`{results.get('dataset', dataset)}`, split `{results.get('split', 'test')}`), one prediction per "
-            "episode."
+            f"episode{EVALUATED_WINDOWS.get(results.get('windows'), '')}."
         )
         per_class = results.get("per_class_accuracy") or {}
         if per_class:
