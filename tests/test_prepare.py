@@ -216,6 +216,74 @@ def test_ctrl_c_during_the_flow_leaves_no_half_dataset_and_no_traceback(
     assert {p: p.stat().st_mtime_ns for p in recorded.rglob("*")} == before
 
 
+@pytest.mark.lerobot_api  # LeRobotDataset.resume, which appends to a finalised dataset
+def test_a_stopped_prepare_keeps_its_episodes_and_resume_finishes_it_as_one_run_would(
+    prepared, tmp_path, monkeypatch, capsys, caplog
+):
+    """Ctrl-C in the sixth episode's flow keeps the five written, which nothing trains on; the same command
+    with --resume=true computes the flow of the other seven only and writes what one whole run writes."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from lerobot_densetact.cli.prepare import main
+    from lerobot_densetact.data.prepare import FLOW_META_PATH, PROGRESS_PATH
+    from lerobot_densetact.policies.layer_classifier import LayerClassifierConfig, LayerClassifierPolicy
+    from lerobot_densetact.tactile.flow import FlowComputer
+
+    recorded, whole = prepared
+    dense, calls = FlowComputer.dense, []
+    pairs_per_episode = len(IMAGE_KEYS) * (FRAMES - 1)
+    stop = [5 * pairs_per_episode + 3]
+
+    def counted(self, *args):
+        calls.append(1)
+        if len(calls) == stop[0]:
+            raise KeyboardInterrupt
+        return dense(self, *args)
+
+    monkeypatch.setattr(FlowComputer, "dense", counted)
+    out = tmp_path / "out"
+    argv = [
+        "--dataset.repo_id=local/rec",
+        f"--dataset.root={recorded}",
+        "--output.repo_id=local/rec_flow",
+        f"--output.root={out}",
+        f"--method={METHOD}",
+        "--num_workers=1",
+        "--progress=false",
+    ]
+    assert main(argv) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "densetact prepare: interrupted"
+    assert "Kept the 5 of 12 episodes" in caplog.text and "--resume=true" in caplog.text
+    assert LeRobotDatasetMetadata("local/rec_flow", root=out).total_episodes == 5
+    assert not (out / FLOW_META_PATH).exists() and not (out / "meta" / "split.json").exists()
+    with pytest.raises(DenseTactError, match="unfinished `densetact prepare` \\(5 of 12 episodes"):
+        LayerClassifierPolicy(LayerClassifierConfig(device="cpu"), dataset_meta=LeRobotDatasetMetadata("local/rec_flow", root=out))  # fmt: skip
+    # A new run does not silently replace it, nor does a resume with another method.
+    for extra, message in [([], "--resume=true to finish it"), (["--resume=true", "--method=farneback_half"], "with method farneback_quarter, not")]:  # fmt: skip
+        with pytest.raises(SystemExit) as info:
+            main([*argv, *extra])
+        assert info.value.code == 2 and message in capsys.readouterr().err
+
+    calls.clear()
+    stop[0] = 0
+    assert main([*argv, "--resume=true"]) == 0
+    assert len(calls) == 7 * pairs_per_episode  # the five kept episodes' flow is not computed again
+    assert not (out / PROGRESS_PATH).exists()
+
+    def table(root):
+        return pa.concat_tables(
+            pq.read_table(f) for f in sorted((root / "data").rglob("*.parquet"))
+        ).to_pydict()
+
+    assert table(out) == table(whole.root)
+    for name in ("meta/stats.json", "meta/split.json"):
+        assert json.loads((out / name).read_text()) == json.loads((whole.root / name).read_text()), name
+    flow_json, whole_json = (json.loads((r / FLOW_META_PATH).read_text()) for r in (out, whole.root))
+    assert {**flow_json, "seconds": 0} == {**whole_json, "seconds": 0}
+
+
 def test_dataset_without_tactile_cameras_lists_its_features(tmp_path):
     from lerobot.datasets import LeRobotDataset
 

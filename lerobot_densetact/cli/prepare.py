@@ -4,12 +4,15 @@
     densetact prepare --dataset.repo_id=me/cloth --dataset.root=data/cloth --method=farneback \\
         --output.root=data/cloth_paper_flow --overwrite=true
     densetact prepare --dataset.repo_id=me/cloth --dataset.root=data/cloth --push_to_hub=true
+    densetact prepare --dataset.repo_id=me/cloth --dataset.root=data/cloth --resume=true   # after a Ctrl-C
 
 Reads a recorded dataset (lerobot-record or densetact simulate) and writes ``<repo_id>_flow`` at
 ``<root>_flow`` (no videos): ``observation.flow.tactile_left`` / ``observation.flow.tactile_right``
 (float32 (2, 96, 128), magnitude and angle), ``observation.state``, ``action``, the tasks, plus
 ``meta/flow.json`` (how the flow was made), ``meta/split.json`` (the split) and ``meta/stats.json`` from
-the train episodes only. The steps are in :mod:`lerobot_densetact.data.prepare`; see docs/flow.md.
+the train episodes only. Stopped (Ctrl-C, an error), it keeps the episodes it has written, and the same
+command with ``--resume=true`` computes the rest. The steps are in :mod:`lerobot_densetact.data.prepare`;
+see docs/flow.md.
 """
 
 from __future__ import annotations
@@ -51,6 +54,8 @@ class PrepareConfig:
     method: str = DEFAULT_FLOW_METHOD
     # Replace an existing output dataset.
     overwrite: bool = False
+    # Finish the output that a stopped prepare left: flow for the episodes it lacks, then the split and stats.
+    resume: bool = False
     # Processes computing flow (default: all CPU cores; 1 computes in the main process).
     num_workers: int | None = None
     # Seed and train/val/test fractions of the per-class stratified split over episodes.
@@ -68,6 +73,12 @@ class PrepareConfig:
     private: bool = False
     tags: list[str] | None = None
 
+    def __post_init__(self) -> None:
+        if self.resume and self.overwrite:
+            raise DenseTactError(
+                "--resume=true keeps the unfinished output and --overwrite=true replaces it: give one of them."
+            )
+
 
 def prepare(cfg: PrepareConfig):
     """Read the recorded dataset, write the prepared one, return a :class:`PrepareResult` saying where.
@@ -81,10 +92,13 @@ def prepare(cfg: PrepareConfig):
     from lerobot_densetact.cli.simulate import read_manifest
     from lerobot_densetact.data import checks
     from lerobot_densetact.data.prepare import (
+        PROGRESS_PATH,
         PrepareResult,
+        Progress,
         default_output,
         finish_prepared,
         nominal_interval_s,
+        unfinished_message,
         write_flow_dataset,
     )
     from lerobot_densetact.data.storage import check_compression
@@ -115,7 +129,16 @@ def prepare(cfg: PrepareConfig):
     layers = checks.episode_layers(tasks)
     for warning in checks.label_warnings(tasks, layers, cfg.split_fractions):
         logger.warning(warning)
-    checks.make_room(output_root, cfg.overwrite, source_root=source_root)
+    unfinished = Progress.read(output_root) if output_root.is_dir() else None
+    if cfg.resume and unfinished is None and output_root.exists():
+        raise DenseTactError(
+            f"--resume=true: {output_root} holds no unfinished densetact prepare (no {PROGRESS_PATH}). "
+            "Choose another --output.root, or --overwrite=true to replace it."
+        )
+    if unfinished is not None and not cfg.resume and not cfg.overwrite:
+        raise DenseTactError(unfinished_message(output_root, unfinished))
+    if unfinished is None or not cfg.resume:
+        checks.make_room(output_root, cfg.overwrite, source_root=source_root)
 
     # LeRobot's per-episode bookkeeping shows a `datasets` progress bar of its own for every episode saved.
     datasets.disable_progress_bars()
@@ -124,7 +147,15 @@ def prepare(cfg: PrepareConfig):
         total=len(tasks), desc=f"flow ({flow_method.name})", unit="episode", disable=not cfg.progress
     ) as bar:
         flow_stats, frame_sizes = write_flow_dataset(
-            meta, source_root, output_repo_id, output_root, flow_method.name, tasks, workers, bar.update
+            meta,
+            source_root,
+            output_repo_id,
+            output_root,
+            flow_method.name,
+            tasks,
+            workers,
+            bar.update,
+            resume=cfg.resume,
         )
     image_features = {s: meta.features[checks.IMAGE_FEATURES[s]] for s in frame_sizes}
     rescaled_to = nominal_interval_s(meta)

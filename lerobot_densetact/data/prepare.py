@@ -14,11 +14,17 @@ the recording, with the recording's tasks (labels), episode indices and fps, plu
 
 Flow is computed in worker processes (one episode at a time, OpenCV single-threaded in each); the main
 process writes the output dataset. Nothing here needs a GPU.
+
+The faithful flow costs hours on a large recording, so a prepare that is stopped (Ctrl-C, an error) keeps
+the episodes it has written, finalised, with ``meta/prepare_progress.json``: which source and method they
+came from, and each one's flow stats. Until a run with ``resume`` completes it, the dataset has no split or
+flow metadata and :func:`check_finished` refuses it, so nothing trains on part of a recording by mistake.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -45,9 +51,11 @@ from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.tactile.flow import FlowComputer, rescale_to_interval
 
 FLOW_META_PATH = "meta/flow.json"
+PROGRESS_PATH = "meta/prepare_progress.json"
 FLOW_NAMES = ["channel", "height", "width"]  # channel 0 magnitude, 1 angle
 OUTPUT_SUFFIX = "_flow"
 _LEROBOT_DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+logger = logging.getLogger(__name__)
 STATS_NOTE = (
     "meta/stats.json is computed from the train episodes of meta/split.json only; flow stats are per "
     "channel (shape (2, 1, 1))"
@@ -174,6 +182,72 @@ def _init_worker() -> None:
     cv2.setNumThreads(1)
 
 
+@dataclass
+class Progress:
+    """What ``meta/prepare_progress.json`` holds: the run's source and method, and per written episode its
+    flow stats and source frame sizes, which the finished dataset's stats and metadata need."""
+
+    source_root: str
+    source_episodes: int
+    method: str
+    flow_stats: dict[int, dict] = field(default_factory=dict)  # episode -> feature -> channel_stats
+    frame_sizes: dict[int, dict] = field(default_factory=dict)  # episode -> sensor -> [width, height]
+
+    def write(self, root: Path) -> None:
+        data = {
+            "source_root": self.source_root,
+            "source_episodes": self.source_episodes,
+            "method": self.method,
+            "episodes": {
+                str(ep): {
+                    "flow_stats": {
+                        k: {n: np.asarray(v).tolist() for n, v in st.items()} for k, st in stats.items()
+                    },
+                    "frame_sizes": self.frame_sizes[ep],
+                }
+                for ep, stats in self.flow_stats.items()
+            },
+        }
+        path = root / PROGRESS_PATH
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(data))
+        tmp.replace(path)
+
+    @classmethod
+    def read(cls, root: Path) -> Progress | None:
+        path = root / PROGRESS_PATH
+        if not path.is_file():
+            return None
+        data = json.loads(path.read_text())
+        episodes = {int(ep): e for ep, e in data["episodes"].items()}
+        return cls(
+            data["source_root"],
+            int(data["source_episodes"]),
+            data["method"],
+            {
+                ep: {k: {n: np.asarray(v) for n, v in st.items()} for k, st in e["flow_stats"].items()}
+                for ep, e in episodes.items()
+            },
+            {ep: e["frame_sizes"] for ep, e in episodes.items()},
+        )
+
+
+def unfinished_message(root: Path, progress: Progress) -> str:
+    return (
+        f"{root} is an unfinished `densetact prepare` ({len(progress.flow_stats)} of "
+        f"{progress.source_episodes} episodes, method {progress.method}, from {progress.source_root}). "
+        "Run the same densetact prepare command with --resume=true to finish it, or --overwrite=true to "
+        "start over."
+    )
+
+
+def check_finished(root: str | Path) -> None:
+    """Refuse a prepared dataset that a stopped ``densetact prepare`` left half done."""
+    progress = Progress.read(Path(root))
+    if progress is not None:
+        raise DenseTactError(unfinished_message(Path(root), progress))
+
+
 def write_flow_dataset(
     meta,
     source_root: Path,
@@ -183,29 +257,44 @@ def write_flow_dataset(
     tasks: Mapping[int, str],
     num_workers: int,
     progress: Callable[[int], object],
+    resume: bool = False,
 ) -> tuple[dict[int, dict], dict[str, set]]:
-    """Write the prepared dataset ``repo_id`` at ``root``, episode by episode, as the workers finish them.
+    """Write the prepared dataset ``repo_id`` at ``root``, episode by episode, as the workers finish them;
+    with ``resume``, append the episodes that an unfinished run at ``root`` lacks (see the module docstring).
 
-    Returns the per-episode flow stats and the source frame sizes seen per sensor. A failure removes the
-    half-written output: it is worse than none."""
+    Returns the per-episode flow stats and the source frame sizes seen per sensor. A failure before the
+    first episode is written removes the output; after it, the output keeps what it has, finalised and
+    marked unfinished."""
     from lerobot.datasets import LeRobotDataset
 
     features = flow_dataset_features(meta)
     copy_keys = [k for k in features if k not in FLOW_FEATURES.values()]
     reader = EpisodeReader(source_root, copy_keys, dtype=None)
-    out = LeRobotDataset.create(
-        repo_id=repo_id,
-        fps=meta.fps,
-        features=features,
-        root=root,
-        robot_type=meta.robot_type,
-        use_videos=False,
-        video_backend=VIDEO_BACKEND,
-    )
-    jobs = episode_jobs(meta, source_root, method)
+    done = Progress.read(root) if resume else None
+    if done is not None:
+        check_resumable(root, done, meta, source_root, method)
+        out = LeRobotDataset.resume(repo_id, root=root, video_backend=VIDEO_BACKEND)
+        if out.meta.total_episodes != len(done.flow_stats):
+            raise DenseTactError(
+                f"{root} holds {out.meta.total_episodes} episodes but its {PROGRESS_PATH} lists "
+                f"{len(done.flow_stats)}: it cannot be resumed. Start over with --overwrite=true."
+            )
+    else:
+        done = Progress(str(source_root.resolve()), int(meta.total_episodes), method)
+        out = LeRobotDataset.create(
+            repo_id=repo_id,
+            fps=meta.fps,
+            features=features,
+            root=root,
+            robot_type=meta.robot_type,
+            use_videos=False,
+            video_backend=VIDEO_BACKEND,
+        )
+    progress(len(done.flow_stats))
+    jobs = [
+        job for job in episode_jobs(meta, source_root, method) if job.episode_index not in done.flow_stats
+    ]
     workers = max(1, min(num_workers, len(jobs)))
-    flow_stats: dict[int, dict] = {}
-    source_sizes: dict[str, set] = {sensor: set() for sensor in TACTILE_SENSORS}
     pool = None
     if workers > 1:
         pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker)
@@ -227,20 +316,40 @@ def write_flow_dataset(
                 frame["task"] = tasks[ep]
                 out.add_frame(frame)
             out.save_episode()
-            flow_stats[ep] = episode_stats
-            for sensor, size in sizes.items():
-                source_sizes[sensor].add(tuple(size))
+            done.flow_stats[ep], done.frame_sizes[ep] = episode_stats, sizes
+            done.write(root)
             progress(1)
     except BaseException:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
         out.finalize()
-        shutil.rmtree(root, ignore_errors=True)
+        if not done.flow_stats:
+            shutil.rmtree(root, ignore_errors=True)
+        else:
+            logger.warning(
+                f"Kept the {len(done.flow_stats)} of {done.source_episodes} episodes written so far at {root}. "
+                "Run the same command with --resume=true to finish it."
+            )
         raise
     if pool is not None:
         pool.shutdown(wait=True)
     out.finalize()
-    return flow_stats, source_sizes
+    source_sizes: dict[str, set] = {sensor: set() for sensor in TACTILE_SENSORS}
+    for sizes in done.frame_sizes.values():
+        for sensor, size in sizes.items():
+            source_sizes[sensor].add(tuple(size))
+    return done.flow_stats, source_sizes
+
+
+def check_resumable(root: Path, done: Progress, meta, source_root: Path, method: str) -> None:
+    """The unfinished run at ``root`` was made from this recording with this method."""
+    source = str(source_root.resolve())
+    if (done.source_root, done.source_episodes, done.method) != (source, int(meta.total_episodes), method):
+        raise DenseTactError(
+            f"--resume=true: {root} was being prepared from {done.source_root} ({done.source_episodes} "
+            f"episodes) with method {done.method}, not from {source} ({meta.total_episodes} episodes) with "
+            f"{method}. Give the same --dataset.root and --method, or start over with --overwrite=true."
+        )
 
 
 def finish_prepared(
@@ -264,6 +373,7 @@ def finish_prepared(
     write_stats(train_only_stats(root, split["train"], flow_stats), root)
     meta = {**flow_meta, "parquet_compression": compression, "stats": STATS_NOTE}
     (root / FLOW_META_PATH).write_text(json.dumps(meta, indent=2) + "\n")
+    (root / PROGRESS_PATH).unlink(missing_ok=True)
     return split
 
 

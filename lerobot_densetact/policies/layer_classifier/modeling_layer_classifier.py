@@ -29,6 +29,7 @@ from lerobot_densetact.constants import (
 )
 from lerobot_densetact.data.checks import dataset_fingerprint
 from lerobot_densetact.data.labels import parse_task
+from lerobot_densetact.data.prepare import check_finished
 from lerobot_densetact.data.split import SPLIT_PATH, load_split
 from lerobot_densetact.data.stats import train_only_stats
 from lerobot_densetact.errors import PREPARE_HINT, DenseTactError
@@ -316,10 +317,11 @@ class LayerClassifierPolicy(PreTrainedPolicy):
     def check_dataset(self, meta) -> None:
         """A DenseTactError when the dataset ``meta`` cannot feed this model: a feature it reads is missing
         (flow: the dataset was not prepared), has another shape than the trained model's, or the state lacks
-        an entry the model reads. lerobot-train (through :meth:`adopt_dataset`) and ``densetact evaluate`` both
-        ask this one question."""
+        an entry the model reads; or a stopped ``densetact prepare`` left it half done. lerobot-train (through
+        :meth:`adopt_dataset`) and ``densetact evaluate`` both ask this one question."""
         from lerobot.utils.feature_utils import dataset_to_policy_features
 
+        check_finished(meta.root)
         cfg = self.config
         features = dataset_to_policy_features(meta.features)
         missing = [key for key in cfg.input_keys if key not in features]
