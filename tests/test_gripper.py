@@ -274,6 +274,24 @@ def test_a_cable_pulled_between_a_timeout_and_its_retry_is_named(gripper):
         gripper.get_observation()
 
 
+def test_a_cable_pulled_after_the_last_timeout_is_named(gripper):
+    """The race CI hit next: every try times out, and the cable goes before the diagnosis pings the motors.
+    The pings' I/O errors must name the lost port, and the virtual bus's description of itself, which reads
+    the port, must not fail in its place with a bare termios.error."""
+    gripper.sim.bus.line_fault = faults.LineFault(corrupt=False, period=1)  # every reply is lost
+    ping = gripper.bus.ping
+
+    def pull_then_ping(*args, **kwargs):
+        if gripper.sim.bus.alive():
+            gripper.sim.bus.pull_cable()
+        return ping(*args, **kwargs)
+
+    gripper.bus.ping = pull_then_ping
+    with pytest.raises(ConnectionError, match=r"serial port 'sim' is gone.*Plug it back in"):
+        gripper.get_observation()
+    assert "driver at an unreadable baud rate" in gripper.sim.bus.describe()
+
+
 def test_a_camera_that_does_not_open_says_how_to_find_one():
     camera = DenseTactCamera(DenseTactCameraConfig(index_or_path=Path("/dev/video-none"), width=W, height=H))
     with pytest.raises(ConnectionError, match="densetact find-cameras"):

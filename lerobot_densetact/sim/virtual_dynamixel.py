@@ -431,11 +431,15 @@ class VirtualDynamixelBus:
     def describe(self) -> str:
         """What the bus has seen, for error messages when the driver finds no motor."""
         bauds = sorted({d.baudrate for d in self.devices})
+        try:
+            host = f"{self._host_baudrate()} baud"
+        except (OSError, termios.error) as e:  # the cable is pulled: the driver's side cannot be read
+            host = f"an unreadable baud rate ({e})"
         return (
             f"virtual bus on {self.port}: {self.bytes_read} bytes read, {self.packets_served} packets served, "
             f"{self.packets_unanswered} unanswered, {self.bad_packets} with a bad CRC, "
             f"{max(0, self._bytes_sent - self._bytes_done)} bytes sent not yet answered; driver at "
-            f"{self._host_baudrate()} baud, motors at {bauds} baud with IDs {[d.id for d in self.devices]}, "
+            f"{host}, motors at {bauds} baud with IDs {[d.id for d in self.devices]}, "
             f"plugged {self.plugged or 'all'}; bus thread {'alive' if self._thread.is_alive() else 'dead'}"
         )
 
@@ -527,7 +531,7 @@ class VirtualDynamixelBus:
         """
         with contextlib.suppress(TimeoutError):
             self.drain()
-        with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError, termios.error):
             termios.tcflush(self._slave, termios.TCIFLUSH)
 
     def _consume(self, buffer: bytes) -> bytes:

@@ -469,7 +469,7 @@ class DenseTactGripper(Robot):
 
     def _port_gone(self, error: BaseException) -> bool:
         """Whether the serial device itself went away (I/O errors, or its device file gone), which no
-        retry mends."""
+        retry mends. A transaction that timed out as the cable came out shows only the missing file."""
         chain: BaseException | None = error
         while chain is not None:
             if isinstance(chain, OSError) and chain.errno in (errno.EIO, errno.ENXIO, errno.ENODEV):
@@ -477,16 +477,19 @@ class DenseTactGripper(Robot):
             if "I/O error" in str(chain) or "Input/output error" in str(chain):
                 return True
             chain = chain.__cause__ or chain.__context__
-        return self.config.port.startswith("/dev/") and not os.path.exists(self.config.port)
+        # A USB serial device's file goes with its cable, as the simulator's pseudo-terminal goes with its own.
+        port = str(getattr(self.bus, "port", self.config.port))
+        return port.startswith("/dev/") and not os.path.exists(port)
 
     def _diagnose(self, error: BaseException) -> str:
         """Which part failed and what to do, for a bus transaction that failed for good."""
         resume = "Saved episodes are kept: fix it, then record the rest with --resume=true."
+        gone = (
+            f"The gripper's serial port {self.config.port!r} is gone (the USB cable was pulled, or the "
+            f"OpenRB-150 lost power). Plug it back in and check the port with `lerobot-find-port`. {resume}"
+        )
         if self._port_gone(error):
-            return (
-                f"The gripper's serial port {self.config.port!r} is gone (the USB cable was pulled, or the "
-                f"OpenRB-150 lost power). Plug it back in and check the port with `lerobot-find-port`. {resume}"
-            )
+            return gone
         silent = []
         for joint in JOINTS:
             try:
@@ -494,6 +497,8 @@ class DenseTactGripper(Robot):
                     silent.append(joint)
             except Exception:
                 silent.append(joint)
+        if self._port_gone(error):  # the transaction timed out as the cable came out: gone by now
+            return gone
         if silent and len(silent) < len(JOINTS):
             named = ", ".join(f"{j} (ID {MOTOR_IDS[j]})" for j in silent)
             return f"{named} stopped answering: check the cable to that motor and its power. {resume}"
