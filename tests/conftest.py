@@ -4,13 +4,27 @@ Building them takes most of the time of the tests that use them (``small_checkpo
 ``lerobot-train``), hence session scope.
 """
 
+import os
+import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
-import pytest
-from fixtures.prepared import FixtureSpec, lerobot_train_command, make_prepared_dataset
+# LeRobot reads a dataset's parquet files through `datasets.Dataset.from_parquet`, which keeps an Arrow copy
+# of each under HF_DATASETS_CACHE (~/.cache/huggingface/datasets) and never removes it, so the copies of
+# every run's temporary datasets would pile up in the user's home. The tests, and the LeRobot commands they
+# start, keep theirs in a folder of their own. Set before anything imports `datasets`, which reads it once.
+HF_DATASETS_CACHE = tempfile.mkdtemp(prefix="densetact-tests-datasets-cache-")
+os.environ["HF_DATASETS_CACHE"] = HF_DATASETS_CACHE
 
-from lerobot_densetact.sim.virtual_dynamixel import leave_realtime_scheduling
+import pytest  # noqa: E402
+from fixtures.prepared import FixtureSpec, lerobot_train_command, make_prepared_dataset  # noqa: E402
+
+from lerobot_densetact.sim.virtual_dynamixel import leave_realtime_scheduling  # noqa: E402
+
+
+def pytest_sessionfinish(session, exitstatus):
+    shutil.rmtree(HF_DATASETS_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True)
