@@ -266,6 +266,8 @@ def test_a_stopped_prepare_keeps_its_episodes_and_resume_finishes_it_as_one_run_
             main([*argv, *extra])
         assert info.value.code == 2 and message in capsys.readouterr().err
 
+    with pytest.raises(DenseTactError, match="give one of them"):
+        PrepareConfig(DatasetRef("local/rec", recorded), resume=True, overwrite=True)
     calls.clear()
     stop[0] = 0
     assert main([*argv, "--resume=true"]) == 0

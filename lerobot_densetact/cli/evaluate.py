@@ -5,11 +5,11 @@
 
 On the ``test`` split of ``meta/split.json``: one prediction per episode (the window that ends at its last
 frame, as the streaming detector holds it when the trial ends; ``--windows=first`` for the window from
-frame 0, ``--windows=all`` to average windows), accuracy, per-class accuracy, confusion matrix and t-SNE PNGs, a
-static-grasp kNN baseline and the pre-contact confound probe, which warns when the recording order may be
-what the model measures (:mod:`lerobot_densetact.eval.baseline`), ``results.json``; the checkpoint gets
-``test_results.json`` and an updated model card, which ``--push_to_hub=true --repo_id=me/layer_classifier``
-uploads with the checkpoint. See docs/classifier.md.
+frame 0, ``--windows=all`` to average windows), accuracy, per-class accuracy, confusion matrix and t-SNE
+PNGs, a static-grasp kNN baseline and the pre-contact confound probe, which warns when the recording order
+may be what the model measures (:mod:`lerobot_densetact.eval.baseline`), ``results.json``; the checkpoint
+gets ``test_results.json`` and an updated model card, which ``--push_to_hub=true
+--repo_id=me/layer_classifier`` uploads with the checkpoint. See docs/classifier.md.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 By default (``windows="last"``) the prediction comes from the window that ends at the episode's last
 frame: what the streaming detector (``detector.LayerDetector``) holds when the trial ends, so what a
-pipeline that asks after the rub gets. It sees the whole rub, and on the decision-time curve
-(docs/classifier.md) the accuracy was still rising at the rub's end. ``windows="first"`` is the window from
+pipeline that asks after the rub gets. The default window (19.2 s) then covers the whole 16 s rub, and
+on the decision-time curve (docs/classifier.md) the accuracy was still rising at the rub's end. ``windows="first"`` is the window from
 frame 0 (the grasp and the start of the rub, as in the paper, where a trial is one window; and what
 ``benchmarks/bench_accuracy.py`` scores); ``windows="all"`` averages the class probabilities of windows
 starting every ``n_frames // 2`` frames.
