@@ -105,7 +105,7 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     if not cfg.dataset.repo_id:
         raise DenseTactError("Give the prepared dataset with --dataset.repo_id=... (and --dataset.root=...).")
     if cfg.windows not in WINDOWS:
-        raise DenseTactError(f"--windows must be one of {WINDOWS}, got {cfg.windows!r}.")
+        raise DenseTactError(f"--windows must be one of {list(WINDOWS)}, got {cfg.windows!r}.")
     # Before LeRobot reads it: it would take an unfinalised dataset for one to download from the Hub.
     require_finalised(
         cfg.dataset.root if cfg.dataset.root is not None else HF_LEROBOT_HOME / cfg.dataset.repo_id

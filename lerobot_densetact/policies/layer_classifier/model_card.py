@@ -20,18 +20,14 @@ from huggingface_hub import HfApi, ModelCard, ModelCardData
 from lerobot.configs.train import TRAIN_CONFIG_NAME  # 0.6.1 has it here only
 from lerobot.datasets.dataset_metadata import CODEBASE_VERSION
 
+from lerobot_densetact.eval.predict import WINDOWS
+
 from .configuration_layer_classifier import LAYER_CLASSIFIER, LayerClassifierConfig
 
 RESULTS_FILE = "test_results.json"
 CARD_FILE = "README.md"
 # What LeRobot's own model pushes upload from a saved model: weights, configs, processors, the card.
 UPLOAD_PATTERNS = ["*.safetensors", "*.json", "*.yaml", "*.md"]
-# How `densetact evaluate --windows=...` turned an episode into its one prediction.
-EVALUATED_WINDOWS = {
-    "last": ", from the window that ends at its last frame (the streaming detector's answer at the trial's end)",
-    "first": ", from the window that starts at its frame 0",
-    "all": ", the mean of windows every n_frames/2 frames",
-}
 
 
 def make_model_card(
@@ -119,10 +115,11 @@ def make_model_card(
             if interval
             else "no interval stored (rerun `densetact evaluate`)"
         )
+        window = WINDOWS.get(results.get("windows"))  # results written before the choice was stored: none
         lines.append(
             f"- Test accuracy: **{acc:.4f}**, {interval} ({n_correct} of {n} test episodes of "
             f"`{results.get('dataset', dataset)}`, split `{results.get('split', 'test')}`), one prediction per "
-            f"episode{EVALUATED_WINDOWS.get(results.get('windows'), '')}."
+            f"episode{f', {window}' if window else ''}."
         )
         per_class = results.get("per_class_accuracy") or {}
         if per_class:
