@@ -155,7 +155,7 @@ def prepare(cfg: PrepareConfig):
             tasks,
             workers,
             bar.update,
-            resume=cfg.resume,
+            resume=unfinished if cfg.resume else None,
         )
     image_features = {s: meta.features[checks.IMAGE_FEATURES[s]] for s in frame_sizes}
     rescaled_to = nominal_interval_s(meta)

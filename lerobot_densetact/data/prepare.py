@@ -257,10 +257,11 @@ def write_flow_dataset(
     tasks: Mapping[int, str],
     num_workers: int,
     progress: Callable[[int], object],
-    resume: bool = False,
+    resume: Progress | None = None,
 ) -> tuple[dict[int, dict], dict[str, set]]:
     """Write the prepared dataset ``repo_id`` at ``root``, episode by episode, as the workers finish them;
-    with ``resume``, append the episodes that an unfinished run at ``root`` lacks (see the module docstring).
+    with ``resume`` (the :class:`Progress` of an unfinished run at ``root``), append the episodes it lacks
+    (see the module docstring).
 
     Returns the per-episode flow stats and the source frame sizes seen per sensor. A failure before the
     first episode is written removes the output; after it, the output keeps what it has, finalised and
@@ -270,7 +271,7 @@ def write_flow_dataset(
     features = flow_dataset_features(meta)
     copy_keys = [k for k in features if k not in FLOW_FEATURES.values()]
     reader = EpisodeReader(source_root, copy_keys, dtype=None)
-    done = Progress.read(root) if resume else None
+    done = resume
     if done is not None:
         check_resumable(root, done, meta, source_root, method)
         out = LeRobotDataset.resume(repo_id, root=root, video_backend=VIDEO_BACKEND)
