@@ -123,6 +123,8 @@ RUNS = {
     ]
 }  # fmt: skip
 
+# The default model's row, under either name its results were written with (fast_lr3e-4 on cloth).
+DEFAULT_RUN = "default|fast_lr3e-4"
 # The paper's Table I on cloth, row by row: (run, inputs, backbone, head). The rows are the variants of the
 # paper's reference code (github.com/armlabstanford/dynamic_cloth_detection, models/), plus two without flow
 # that say what the rub adds to the static information. Table II on paper: models 1 to 3.
@@ -140,22 +142,21 @@ TABLES = {
         ("flow_only", "S1 + S2 flow", "CNN", "transformer"),
         ("s12_wrench", "S1 + S2 flow + wrench", "CNN", "transformer"),
         ("no_wrench", "S1 + S2 flow + joints", "CNN", "transformer"),
-        ("default|fast_lr3e-4", "S1 + S2 flow + wrench + joints", "CNN", "transformer"),
+        (DEFAULT_RUN, "S1 + S2 flow + wrench + joints", "CNN", "transformer"),
         ("cnn_bn", "S1 + S2 flow + wrench + joints", "CNN*", "transformer"),
         ("naive_cnn", "S1 + S2 flow + wrench + joints", "CNN", "none"),
         ("no_flow", "wrench + joints (no flow)", "-", "transformer"),
         ("joints_only", "joints (no flow)", "-", "transformer"),
     ],
     "ii": [
-        ("default", "1: S1 + S2 flow + wrench + joints", "CNN", "transformer"),
+        (DEFAULT_RUN, "1: S1 + S2 flow + wrench + joints", "CNN", "transformer"),
         ("flow_only", "2: S1 + S2 flow", "CNN", "transformer"),
         ("no_flow", "3: wrench + joints (no flow)", "-", "transformer"),
     ],
 }
-# A row's run is the first of its "|"-separated names that was run (fast_lr3e-4 is the default model, under
-# the name its cloth results were written with). The paper's own test accuracy (correct, trials) where this
-# project has it: its best model, the default (DESIGN.md). Its other rows' figures are in its tables, which
-# are not on this machine: not quoted.
+# A row's run is the first of its "|"-separated names that was run. The paper's own test accuracy
+# (correct, trials) where this project has it: its best model, the default (DESIGN.md). Its other rows'
+# figures are in its tables, which are not on this machine: not quoted.
 PAPER_FIGURES = {"i": {"default": (55, 56)}, "ii": {"default": (26, 32)}}
 
 
@@ -534,6 +535,26 @@ def paired_difference(a: np.ndarray, b: np.ndarray, n_boot: int = 4000) -> tuple
     return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
+def versus_default(rows: list[dict], default_rows: list[dict], is_default: bool) -> str:
+    """A row's 4-class accuracy minus the default model's, paired on the test trials of the split seeds
+    both ran."""
+    if is_default:
+        return "0"
+    ref = {r["split_seed"]: r for r in default_rows}
+    both = [r for r in rows if r["split_seed"] in ref]
+    if not both:
+        return "-"
+    correct = []
+    for r in (both, [ref[r["split_seed"]] for r in both]):
+        labels = np.concatenate([x["test_labels"] for x in r]).astype(int)
+        correct.append(np.concatenate([x["test_predictions"] for x in r]).astype(int) == labels)
+    assert all(x["test_episodes"] == ref[x["split_seed"]]["test_episodes"] for x in both), (
+        "different test trials"
+    )
+    mean, lo, hi = paired_difference(*correct)
+    return f"{mean:+.2f} [{lo:+.2f}, {hi:+.2f}] ({','.join(str(r['split_seed']) for r in both)})"
+
+
 def write_paper_table(results: dict, table: str, out: Path) -> str:
     """The paper's Table I (``table="i"``) or II (``"ii"``): one line per ablation run found in ``results``,
     the paper's figure where this project has it, the static-grasp kNN on the same split seeds, and per pair
@@ -545,6 +566,10 @@ def write_paper_table(results: dict, table: str, out: Path) -> str:
         '"rub - grasp": the pair accuracy of the row minus the static-grasp kNN\'s on the same test trials '
         "(kNN fitted on the same training trials of the same split seeds), with a 95% paired bootstrap "
         "interval over those trials: above 0, the rub tells that pair apart better than a static grasp. "
+        "\"- default\": the row's 4-class accuracy minus the default model's on the test trials of the split "
+        "seeds both ran (named after it), with a 95% paired bootstrap interval over those trials, which is "
+        "narrower than the two rows' own intervals suggest, since both are scored on the same trials. With "
+        "this many rows, expect about one in twenty to exclude 0 by chance. "
         '"paper": its test accuracy on real trials, where this project has the figure.',
         "",
     ]
@@ -556,9 +581,10 @@ def write_paper_table(results: dict, table: str, out: Path) -> str:
         lines += [
             f"## {name}",
             "",
-            "| inputs | backbone | head | run | seeds | test acc [95%] | 0 vs 1 | 1 vs 2 | 2 vs 3 | rub - grasp, 0v1 | 1v2 | 2v3 | paper |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| inputs | backbone | head | run | seeds | test acc [95%] | 0 vs 1 | 1 vs 2 | 2 vs 3 | rub - grasp, 0v1 | 1v2 | 2v3 | - default | paper |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]  # fmt: skip
+        default = next((n for n in DEFAULT_RUN.split("|") if n in groups), None)
         for names, inputs, backbone, head in TABLES[table]:
             run_name = next((n for n in names.split("|") if n in groups), names.split("|")[0])
             rows = sorted(groups.get(run_name, []), key=lambda r: r["split_seed"])
@@ -581,9 +607,10 @@ def write_paper_table(results: dict, table: str, out: Path) -> str:
                     diffs.append(f"{mean:+.2f} [{lo:+.2f}, {hi:+.2f}]")
             pairs = " | ".join(_interval(*s["pairs"][f"{a}v{b}"]) for a, b in PAIRS)
             seeds = ",".join(str(r["split_seed"]) for r in rows)
+            versus = "-" if default is None else versus_default(rows, groups[default], run_name == default)
             lines.append(
                 f"| {inputs} | {backbone} | {head} | {run_name} | {seeds} | **{_interval(s['correct'], s['n'])}** | "
-                f"{pairs} | {' | '.join(diffs)} | {paper_text} |"
+                f"{pairs} | {' | '.join(diffs)} | {versus} | {paper_text} |"
             )  # fmt: skip
         for seeds in sorted({tuple(sorted(r["split_seed"] for r in g)) for g in groups.values()}):
             knn_rows = [knn_by_seed[k] for k in seeds if k in knn_by_seed]
@@ -592,7 +619,8 @@ def write_paper_table(results: dict, table: str, out: Path) -> str:
                 pairs = " | ".join(_interval(*s["pairs"][f"{a}v{b}"]) for a, b in PAIRS)
                 lines.append(
                     f"| static grasp: joints + wrench before the rub | - | kNN (k=5) | knn | {','.join(map(str, seeds))} | "
-                    f"**{_interval(s['correct'], s['n'])}** | {pairs} | 0 | 0 | 0 | - |"
+                    f"**{_interval(s['correct'], s['n'])}** | {pairs} | 0 | 0 | 0 | "
+                    f"{versus_default(knn_rows, groups[default], False) if default else '-'} | - |"
                 )  # fmt: skip
         lines.append("")
     return save(lines, results, out)

@@ -257,6 +257,7 @@ def test_a_stopped_prepare_keeps_its_episodes_and_resume_finishes_it_as_one_run_
     assert capsys.readouterr().err.strip().splitlines()[-1] == "densetact prepare: interrupted"
     assert "Kept the 5 of 12 episodes" in caplog.text and "--resume=true" in caplog.text
     assert LeRobotDatasetMetadata("local/rec_flow", root=out).total_episodes == 5
+    assert len((out / PROGRESS_PATH).read_text().splitlines()) == 1 + 5  # the run, then one line an episode
     assert not (out / FLOW_META_PATH).exists() and not (out / "meta" / "split.json").exists()
     with pytest.raises(DenseTactError, match="unfinished `densetact prepare` \\(5 of 12 episodes"):
         LayerClassifierPolicy(LayerClassifierConfig(device="cpu"), dataset_meta=LeRobotDatasetMetadata("local/rec_flow", root=out))  # fmt: skip
@@ -284,6 +285,35 @@ def test_a_stopped_prepare_keeps_its_episodes_and_resume_finishes_it_as_one_run_
         assert json.loads((out / name).read_text()) == json.loads((whole.root / name).read_text()), name
     flow_json, whole_json = (json.loads((r / FLOW_META_PATH).read_text()) for r in (out, whole.root))
     assert {**flow_json, "seconds": 0} == {**whole_json, "seconds": 0}
+
+
+def test_the_progress_file_survives_a_cut_last_line_and_names_a_broken_one(tmp_path):
+    from lerobot_densetact.data.prepare import PROGRESS_PATH, Progress
+
+    (tmp_path / "meta").mkdir()
+    stats = {"observation.flow.tactile_left": {"mean": np.array([[[1.0]], [[2.0]]]), "count": np.array([9])}}
+    progress = Progress("/data/rec", 3, METHOD)
+    progress.start(tmp_path)
+    progress.add(tmp_path, 0, stats, {"left": [128, 96]})
+    progress.add(tmp_path, 2, stats, {"left": [128, 96]})
+    back = Progress.read(tmp_path)
+    assert (back.source_root, back.source_episodes, back.method) == ("/data/rec", 3, METHOD)
+    assert sorted(back.flow_stats) == [0, 2] and back.frame_sizes[2] == {"left": [128, 96]}
+    np.testing.assert_array_equal(
+        back.flow_stats[2]["observation.flow.tactile_left"]["mean"], [[[1.0]], [[2.0]]]
+    )
+
+    path = tmp_path / PROGRESS_PATH
+    text = path.read_text()
+    path.write_text(text[: len(text) - 20])  # a kill in the middle of the last episode's line
+    assert sorted(Progress.read(tmp_path).flow_stats) == [0]
+    lines = text.splitlines()
+    path.write_text("\n".join([lines[0], "{not json", lines[2]]) + "\n")
+    with pytest.raises(DenseTactError, match="line 2, is not JSON.*--overwrite=true"):
+        Progress.read(tmp_path)
+    path.write_text("")
+    with pytest.raises(DenseTactError, match="does not name the run"):
+        Progress.read(tmp_path)
 
 
 def test_dataset_without_tactile_cameras_lists_its_features(tmp_path):

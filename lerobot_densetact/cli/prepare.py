@@ -95,6 +95,7 @@ def prepare(cfg: PrepareConfig):
         PROGRESS_PATH,
         PrepareResult,
         Progress,
+        check_resumable,
         default_output,
         finish_prepared,
         nominal_interval_s,
@@ -137,6 +138,8 @@ def prepare(cfg: PrepareConfig):
         )
     if unfinished is not None and not cfg.resume and not cfg.overwrite:
         raise DenseTactError(unfinished_message(output_root, unfinished))
+    if unfinished is not None and cfg.resume:
+        check_resumable(output_root, unfinished, meta, source_root, flow_method.name)
     if unfinished is None or not cfg.resume:
         checks.make_room(output_root, cfg.overwrite, source_root=source_root)
 

@@ -16,7 +16,7 @@ Flow is computed in worker processes (one episode at a time, OpenCV single-threa
 process writes the output dataset. Nothing here needs a GPU.
 
 The faithful flow costs hours on a large recording, so a prepare that is stopped (Ctrl-C, an error) keeps
-the episodes it has written, finalised, with ``meta/prepare_progress.json``: which source and method they
+the episodes it has written, finalised, with ``meta/prepare_progress.jsonl``: which source and method they
 came from, and each one's flow stats. Until a run with ``resume`` completes it, the dataset has no split or
 flow metadata and :func:`check_finished` refuses it, so nothing trains on part of a recording by mistake.
 """
@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -51,7 +52,7 @@ from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.tactile.flow import FlowComputer, rescale_to_interval
 
 FLOW_META_PATH = "meta/flow.json"
-PROGRESS_PATH = "meta/prepare_progress.json"
+PROGRESS_PATH = "meta/prepare_progress.jsonl"
 FLOW_NAMES = ["channel", "height", "width"]  # channel 0 magnitude, 1 angle
 OUTPUT_SUFFIX = "_flow"
 _LEROBOT_DEFAULT_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -184,8 +185,11 @@ def _init_worker() -> None:
 
 @dataclass
 class Progress:
-    """What ``meta/prepare_progress.json`` holds: the run's source and method, and per written episode its
-    flow stats and source frame sizes, which the finished dataset's stats and metadata need."""
+    """What ``meta/prepare_progress.jsonl`` holds: the run's source and method, and per written episode its
+    flow stats and source frame sizes, which the finished dataset's stats and metadata need.
+
+    JSON lines: the first names the run, then one line is appended per episode written, so recording an
+    episode costs the same at the ten-thousandth as at the first."""
 
     source_root: str
     source_episodes: int
@@ -193,43 +197,60 @@ class Progress:
     flow_stats: dict[int, dict] = field(default_factory=dict)  # episode -> feature -> channel_stats
     frame_sizes: dict[int, dict] = field(default_factory=dict)  # episode -> sensor -> [width, height]
 
-    def write(self, root: Path) -> None:
-        data = {
+    def start(self, root: Path) -> None:
+        """Write the file anew, with the run's line and any episodes already held."""
+        path = root / PROGRESS_PATH
+        run = {
             "source_root": self.source_root,
             "source_episodes": self.source_episodes,
             "method": self.method,
-            "episodes": {
-                str(ep): {
-                    "flow_stats": {
-                        k: {n: np.asarray(v).tolist() for n, v in st.items()} for k, st in stats.items()
-                    },
-                    "frame_sizes": self.frame_sizes[ep],
-                }
-                for ep, stats in self.flow_stats.items()
-            },
         }
-        path = root / PROGRESS_PATH
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(data))
-        tmp.replace(path)
+        lines = [run] + [self._episode_line(ep) for ep in self.flow_stats]
+        path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+
+    def add(self, root: Path, episode: int, flow_stats: dict, frame_sizes: dict) -> None:
+        """Note one more written episode, here and at the end of the file."""
+        self.flow_stats[episode], self.frame_sizes[episode] = flow_stats, frame_sizes
+        with open(root / PROGRESS_PATH, "a") as f:
+            f.write(json.dumps(self._episode_line(episode)) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def _episode_line(self, episode: int) -> dict:
+        stats = {
+            k: {n: np.asarray(v).tolist() for n, v in st.items()}
+            for k, st in self.flow_stats[episode].items()
+        }
+        return {"episode": episode, "flow_stats": stats, "frame_sizes": self.frame_sizes[episode]}
 
     @classmethod
     def read(cls, root: Path) -> Progress | None:
         path = root / PROGRESS_PATH
         if not path.is_file():
             return None
-        data = json.loads(path.read_text())
-        episodes = {int(ep): e for ep, e in data["episodes"].items()}
-        return cls(
-            data["source_root"],
-            int(data["source_episodes"]),
-            data["method"],
-            {
-                ep: {k: {n: np.asarray(v) for n, v in st.items()} for k, st in e["flow_stats"].items()}
-                for ep, e in episodes.items()
-            },
-            {ep: e["frame_sizes"] for ep, e in episodes.items()},
-        )
+        lines = path.read_text().splitlines()
+        try:
+            run = json.loads(lines[0])
+            progress = cls(run["source_root"], int(run["source_episodes"]), run["method"])
+        except (IndexError, KeyError, ValueError):
+            raise DenseTactError(
+                f"{path} does not name the run that wrote it: {root} cannot be resumed. Start over with "
+                "--overwrite=true."
+            ) from None
+        for number, line in enumerate(lines[1:], start=2):
+            try:
+                e = json.loads(line)
+            except ValueError:
+                if number == len(lines):  # cut short by a kill mid-write; the episode count check catches it
+                    break
+                raise DenseTactError(
+                    f"{path}, line {number}, is not JSON: {root} cannot be resumed. Start over with "
+                    "--overwrite=true."
+                ) from None
+            ep = int(e["episode"])
+            progress.flow_stats[ep] = {k: {n: np.asarray(v) for n, v in st.items()} for k, st in e["flow_stats"].items()}  # fmt: skip
+            progress.frame_sizes[ep] = e["frame_sizes"]
+        return progress
 
 
 def unfinished_message(root: Path, progress: Progress) -> str:
@@ -260,8 +281,8 @@ def write_flow_dataset(
     resume: Progress | None = None,
 ) -> tuple[dict[int, dict], dict[str, set]]:
     """Write the prepared dataset ``repo_id`` at ``root``, episode by episode, as the workers finish them;
-    with ``resume`` (the :class:`Progress` of an unfinished run at ``root``), append the episodes it lacks
-    (see the module docstring).
+    with ``resume`` (the :class:`Progress` of an unfinished run at ``root``, which :func:`check_resumable`
+    has passed), append the episodes it lacks (see the module docstring).
 
     Returns the per-episode flow stats and the source frame sizes seen per sensor. A failure before the
     first episode is written removes the output; after it, the output keeps what it has, finalised and
@@ -273,7 +294,6 @@ def write_flow_dataset(
     reader = EpisodeReader(source_root, copy_keys, dtype=None)
     done = resume
     if done is not None:
-        check_resumable(root, done, meta, source_root, method)
         out = LeRobotDataset.resume(repo_id, root=root, video_backend=VIDEO_BACKEND)
         if out.meta.total_episodes != len(done.flow_stats):
             raise DenseTactError(
@@ -291,6 +311,7 @@ def write_flow_dataset(
             use_videos=False,
             video_backend=VIDEO_BACKEND,
         )
+        done.start(root)
     progress(len(done.flow_stats))
     jobs = [
         job for job in episode_jobs(meta, source_root, method) if job.episode_index not in done.flow_stats
@@ -317,8 +338,7 @@ def write_flow_dataset(
                 frame["task"] = tasks[ep]
                 out.add_frame(frame)
             out.save_episode()
-            done.flow_stats[ep], done.frame_sizes[ep] = episode_stats, sizes
-            done.write(root)
+            done.add(root, ep, episode_stats, sizes)
             progress(1)
     except BaseException:
         if pool is not None:
