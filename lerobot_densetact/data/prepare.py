@@ -198,15 +198,13 @@ class Progress:
     frame_sizes: dict[int, dict] = field(default_factory=dict)  # episode -> sensor -> [width, height]
 
     def start(self, root: Path) -> None:
-        """Write the file anew, with the run's line and any episodes already held."""
-        path = root / PROGRESS_PATH
+        """Write the file anew, holding the run's line only."""
         run = {
             "source_root": self.source_root,
             "source_episodes": self.source_episodes,
             "method": self.method,
         }
-        lines = [run] + [self._episode_line(ep) for ep in self.flow_stats]
-        path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+        (root / PROGRESS_PATH).write_text(json.dumps(run) + "\n")
 
     def add(self, root: Path, episode: int, flow_stats: dict, frame_sizes: dict) -> None:
         """Note one more written episode, here and at the end of the file."""
