@@ -287,6 +287,45 @@ def test_a_stopped_prepare_keeps_its_episodes_and_resume_finishes_it_as_one_run_
     assert {**flow_json, "seconds": 0} == {**whole_json, "seconds": 0}
 
 
+def test_a_prepare_in_the_background_stopped_by_sigterm_keeps_its_episodes(prepared, tmp_path):
+    """A job started with `&` or nohup ignores Ctrl-C; SIGTERM (kill, a scheduler) stops it as Ctrl-C would.
+    The command runs as a user types it, in a process of its own, with SIGINT ignored as in the background."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from lerobot_densetact.data.prepare import PROGRESS_PATH
+
+    recorded, _ = prepared
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "lerobot_densetact.cli.main", "prepare", "--dataset.repo_id=local/rec",
+           f"--dataset.root={recorded}", "--output.repo_id=local/rec_flow", f"--output.root={out}",
+           "--method=farneback", "--num_workers=1", "--progress=false"]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    progress, deadline = out / PROGRESS_PATH, time.monotonic() + 120
+    while not (progress.is_file() and len(progress.read_text().splitlines()) >= 2):  # one episode written
+        assert proc.poll() is None and time.monotonic() < deadline, "the prepare ended before it was stopped"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)  # ignored, as in the background
+    time.sleep(0.5)
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines()[-1] == "densetact prepare: terminated (SIGTERM)"
+    kept = len(progress.read_text().splitlines()) - 1
+    assert f"Kept the {kept} of 12 episodes" in err and 1 <= kept < 12
+    assert LeRobotDatasetMetadata("local/rec_flow", root=out).total_episodes == kept
+
+
 def test_the_progress_file_survives_a_cut_last_line_and_names_a_broken_one(tmp_path):
     from lerobot_densetact.data.prepare import PROGRESS_PATH, Progress
 
