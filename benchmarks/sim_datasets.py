@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from lerobot_densetact.data.prepare import PROGRESS_PATH
+
 
 def densetact(*args: str) -> None:
     """Run the ``densetact`` console script of this interpreter's environment."""
@@ -33,15 +35,17 @@ def simulated_flow_dataset(
 
     The recording goes to ``root/raw``, its prepared copy to ``root/raw_flow`` (prepare's default). The
     defaults (one trial a class, small sensors, the fast flow method) make a dataset for timing, not for
-    accuracy.
+    accuracy. What an earlier call left is reused: a finished recording or one stopped part way (both
+    commands resume), and a prepared copy that is finished or resumable.
     """
     root = Path(root)
     raw, prepared = root / "raw", root / "raw_flow"
     repo_id = f"local/{root.name}"
     if (prepared / "meta" / "split.json").is_file():
         return f"{repo_id}_flow", prepared
-    shutil.rmtree(root, ignore_errors=True)
-    root.mkdir(parents=True)
+    if not (prepared / PROGRESS_PATH).is_file():
+        shutil.rmtree(prepared, ignore_errors=True)  # neither finished nor resumable: a killed run's
+    root.mkdir(parents=True, exist_ok=True)
     densetact(
         "simulate",
         f"--material={material}",
@@ -52,11 +56,13 @@ def simulated_flow_dataset(
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={raw}",
         "--dataset.video=false",
+        "--resume=true",
     )
     densetact(
         "prepare",
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={raw}",
         f"--method={method}",
+        "--resume=true",
     )
     return f"{repo_id}_flow", prepared
