@@ -34,12 +34,14 @@ class DemoConfig:
     # 10 trials a class: the per-class 70/15/15 split holds 2 a class out for test (8 trials).
     episodes_per_class: int = 10
     seed: int = 0
-    # Tactile image size of the simulated sensors (flow is expressed at 1024x768 whatever this is), and the
-    # fastest Farnebäck (on 256x192). The accuracy figures of docs/classifier.md were measured on trials of
-    # this size and flow; at 128x96 a trial records in about half the time it takes at 256x192.
+    # Tactile image size of the simulated sensors (flow is expressed at 1024x768 whatever this is); at
+    # 128x96 a trial records in about half the time it takes at 256x192. The accuracy figures of
+    # docs/classifier.md were measured on trials of this size.
     width: int = 128
     height: int = 96
-    flow_method: str = "farneback_quarter"
+    # The fastest flow method whose accuracy lies within the faithful method's interval on the same
+    # simulated trials (benchmarks/results/accuracy_flow.md): the real-time choice, 50x cheaper a frame pair.
+    flow_method: str = "dis_ultrafast"
     # Raw frames instead of AV1 video: lossless and, on 2 cores, a minute faster to write and read back.
     # (The video path is what `lerobot-record` takes; tests and benchmarks/bench_flow.py cover it.)
     video: bool = False
