@@ -304,21 +304,21 @@ def test_a_prepare_in_the_background_stopped_by_sigterm_keeps_its_episodes(prepa
     cmd = [sys.executable, "-m", "lerobot_densetact.cli.main", "prepare", "--dataset.repo_id=local/rec",
            f"--dataset.root={recorded}", "--output.repo_id=local/rec_flow", f"--output.root={out}",
            "--method=farneback", "--num_workers=1", "--progress=false"]  # fmt: skip
-    proc = subprocess.Popen(
-        cmd,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
-    )
+    log = tmp_path / "stderr.log"
+    with open(log, "w") as stderr:  # a file, not a pipe: nothing blocks on a full buffer
+        proc = subprocess.Popen(
+            cmd, stderr=stderr, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)
+        )
     progress, deadline = out / PROGRESS_PATH, time.monotonic() + 120
     while not (progress.is_file() and len(progress.read_text().splitlines()) >= 2):  # one episode written
-        assert proc.poll() is None and time.monotonic() < deadline, "the prepare ended before it was stopped"
+        assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)  # ignored, as in the background
     time.sleep(0.5)
     assert proc.poll() is None
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
+    proc.wait(timeout=60)
+    err = log.read_text()
     assert proc.returncode == 143, err
     assert err.strip().splitlines()[-1] == "densetact prepare: terminated (SIGTERM)"
     kept = len(progress.read_text().splitlines()) - 1
