@@ -8,9 +8,13 @@ paired bootstrap interval; "within" says whether its accuracy lies inside the re
 (the issue's rule for a real-time default). The cost of each method is measured here, side by side, on a
 simulated trial at the sensor's 1024x768 and at the recording's own size.
 
-    python benchmarks/bench_flow_accuracy.py --results benchmarks/results/accuracy_cloth40s_fast_lr3e-4.json:fast_lr3e-4 \\
+    python benchmarks/bench_flow_accuracy.py --results benchmarks/results/accuracy_cloth40s_farneback.json \\
+        benchmarks/results/accuracy_cloth40s_half.json benchmarks/results/accuracy_cloth40s_default.json \\
         benchmarks/results/accuracy_cloth40s_dis.json benchmarks/results/accuracy_cloth40s_av1crf30.json \\
         --out benchmarks/results/accuracy_flow
+
+The faithful ``farneback`` row goes first, so that "within" is the rule: the fastest method inside the
+faithful one's interval is the real-time choice. A file may name its run as ``path.json:run``.
 """
 
 from __future__ import annotations
