@@ -257,7 +257,9 @@ def test_a_stopped_prepare_keeps_its_episodes_and_resume_finishes_it_as_one_run_
     assert capsys.readouterr().err.strip().splitlines()[-1] == "densetact prepare: interrupted"
     assert "Kept the 5 of 12 episodes" in caplog.text and "--resume=true" in caplog.text
     assert LeRobotDatasetMetadata("local/rec_flow", root=out).total_episodes == 5
-    assert len((out / PROGRESS_PATH).read_text().splitlines()) == 1 + 5  # the run, then one line an episode
+    lines = [json.loads(line) for line in (out / PROGRESS_PATH).read_text().splitlines()]
+    assert len(lines) == 1 + 5 + 1 and list(lines[-1]) == ["run_seconds"]  # the run, its episodes, its time
+    stopped_run_s = lines[-1]["run_seconds"]
     assert not (out / FLOW_META_PATH).exists() and not (out / "meta" / "split.json").exists()
     with pytest.raises(DenseTactError, match="unfinished `densetact prepare` \\(5 of 12 episodes"):
         LayerClassifierPolicy(LayerClassifierConfig(device="cpu"), dataset_meta=LeRobotDatasetMetadata("local/rec_flow", root=out))  # fmt: skip
@@ -285,6 +287,7 @@ def test_a_stopped_prepare_keeps_its_episodes_and_resume_finishes_it_as_one_run_
         assert json.loads((out / name).read_text()) == json.loads((whole.root / name).read_text()), name
     flow_json, whole_json = (json.loads((r / FLOW_META_PATH).read_text()) for r in (out, whole.root))
     assert {**flow_json, "seconds": 0} == {**whole_json, "seconds": 0}
+    assert flow_json["seconds"] > stopped_run_s > 0  # both runs' time
 
 
 def test_a_prepare_in_the_background_stopped_by_sigterm_keeps_its_episodes(prepared, tmp_path):
@@ -321,7 +324,7 @@ def test_a_prepare_in_the_background_stopped_by_sigterm_keeps_its_episodes(prepa
     err = log.read_text()
     assert proc.returncode == 143, err
     assert err.strip().splitlines()[-1] == "densetact prepare: terminated (SIGTERM)"
-    kept = len(progress.read_text().splitlines()) - 1
+    kept = sum('"episode"' in line for line in progress.read_text().splitlines())
     assert f"Kept the {kept} of 12 episodes" in err and 1 <= kept < 12
     assert LeRobotDatasetMetadata("local/rec_flow", root=out).total_episodes == kept
 

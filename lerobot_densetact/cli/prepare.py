@@ -159,6 +159,7 @@ def prepare(cfg: PrepareConfig):
             workers,
             bar.update,
             resume=unfinished if cfg.resume else None,
+            started=start,
         )
     image_features = {s: meta.features[checks.IMAGE_FEATURES[s]] for s in frame_sizes}
     rescaled_to = nominal_interval_s(meta)
@@ -178,7 +179,10 @@ def prepare(cfg: PrepareConfig):
             "frame_size": {s: [list(x) for x in sorted(v)] for s, v in frame_sizes.items()},
             "video_info": {s: ft.get("info") for s, ft in image_features.items() if ft["dtype"] == "video"},
         },
-        "seconds": round(time.perf_counter() - start, 2),
+        # Every run's, a stopped one's included.
+        "seconds": round(
+            time.perf_counter() - start + (unfinished.earlier_seconds if cfg.resume and unfinished else 0), 2
+        ),
     }
     split = finish_prepared(
         output_root,

@@ -27,6 +27,7 @@ import json
 import logging
 import os
 import shutil
+import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -189,13 +190,15 @@ class Progress:
     flow stats and source frame sizes, which the finished dataset's stats and metadata need.
 
     JSON lines: the first names the run, then one line is appended per episode written, so recording an
-    episode costs the same at the ten-thousandth as at the first."""
+    episode costs the same at the ten-thousandth as at the first; a stopped run adds the seconds it took, so
+    that the finished dataset's ``meta/flow.json`` counts every run's."""
 
     source_root: str
     source_episodes: int
     method: str
     flow_stats: dict[int, dict] = field(default_factory=dict)  # episode -> feature -> channel_stats
     frame_sizes: dict[int, dict] = field(default_factory=dict)  # episode -> sensor -> [width, height]
+    earlier_seconds: float = 0.0  # the stopped runs' time
 
     def start(self, root: Path) -> None:
         """Write the file anew, holding the run's line only."""
@@ -213,6 +216,12 @@ class Progress:
             f.write(json.dumps(self._episode_line(episode)) + "\n")
             f.flush()
             os.fsync(f.fileno())
+
+    def add_seconds(self, root: Path, seconds: float) -> None:
+        """Note the time a run took before it was stopped."""
+        self.earlier_seconds += seconds
+        with open(root / PROGRESS_PATH, "a") as f:
+            f.write(json.dumps({"run_seconds": round(seconds, 2)}) + "\n")
 
     def _episode_line(self, episode: int) -> dict:
         stats = {
@@ -245,6 +254,9 @@ class Progress:
                     f"{path}, line {number}, is not JSON: {root} cannot be resumed. Start over with "
                     "--overwrite=true."
                 ) from None
+            if "run_seconds" in e:
+                progress.earlier_seconds += float(e["run_seconds"])
+                continue
             ep = int(e["episode"])
             progress.flow_stats[ep] = {k: {n: np.asarray(v) for n, v in st.items()} for k, st in e["flow_stats"].items()}  # fmt: skip
             progress.frame_sizes[ep] = e["frame_sizes"]
@@ -277,6 +289,7 @@ def write_flow_dataset(
     num_workers: int,
     progress: Callable[[int], object],
     resume: Progress | None = None,
+    started: float | None = None,
 ) -> tuple[dict[int, dict], dict[str, set]]:
     """Write the prepared dataset ``repo_id`` at ``root``, episode by episode, as the workers finish them;
     with ``resume`` (the :class:`Progress` of an unfinished run at ``root``, which :func:`check_resumable`
@@ -284,9 +297,11 @@ def write_flow_dataset(
 
     Returns the per-episode flow stats and the source frame sizes seen per sensor. A failure before the
     first episode is written removes the output; after it, the output keeps what it has, finalised and
-    marked unfinished."""
+    marked unfinished, with the seconds since ``started`` (a ``time.perf_counter()``; default: this call's
+    start)."""
     from lerobot.datasets import LeRobotDataset
 
+    started = time.perf_counter() if started is None else started
     features = flow_dataset_features(meta)
     copy_keys = [k for k in features if k not in FLOW_FEATURES.values()]
     reader = EpisodeReader(source_root, copy_keys, dtype=None)
@@ -345,6 +360,7 @@ def write_flow_dataset(
         if not done.flow_stats:
             shutil.rmtree(root, ignore_errors=True)
         else:
+            done.add_seconds(root, time.perf_counter() - started)
             logger.warning(
                 f"Kept the {len(done.flow_stats)} of {done.source_episodes} episodes written so far at {root}. "
                 "Run the same command with --resume=true to finish it."
