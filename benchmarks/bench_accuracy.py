@@ -535,6 +535,13 @@ def paired_difference(a: np.ndarray, b: np.ndarray, n_boot: int = 4000) -> tuple
     return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
+def correct_4class(rows: list[dict]) -> np.ndarray:
+    """Per test trial of ``rows`` (pooled in order): 1 where the 4-class prediction is right, else 0."""
+    labels, _ = pooled(rows)
+    preds = np.concatenate([r["test_predictions"] for r in rows]).astype(int)
+    return (preds == labels).astype(float)
+
+
 def versus_default(rows: list[dict], default_rows: list[dict], is_default: bool) -> str:
     """A row's 4-class accuracy minus the default model's, paired on the test trials of the split seeds
     both ran."""
@@ -544,10 +551,7 @@ def versus_default(rows: list[dict], default_rows: list[dict], is_default: bool)
     both = [r for r in rows if r["split_seed"] in ref]
     if not both:
         return "-"
-    correct = []
-    for r in (both, [ref[r["split_seed"]] for r in both]):
-        labels = np.concatenate([x["test_labels"] for x in r]).astype(int)
-        correct.append(np.concatenate([x["test_predictions"] for x in r]).astype(int) == labels)
+    correct = [correct_4class(both), correct_4class([ref[r["split_seed"]] for r in both])]
     assert all(x["test_episodes"] == ref[x["split_seed"]]["test_episodes"] for x in both), (
         "different test trials"
     )

@@ -26,8 +26,7 @@ import sys
 from pathlib import Path
 
 import cv2
-import numpy as np
-from bench_accuracy import PAIRS, _interval, paired_difference, pooled, save, summary
+from bench_accuracy import PAIRS, _interval, correct_4class, paired_difference, pooled, save, summary
 from bench_flow import active_frames, sim_trial, time_method
 
 from lerobot_densetact.eval.metrics import pair_correct
@@ -52,12 +51,6 @@ def describe(dataset_root: Path) -> dict:
         "frames": f"{encoder['vcodec']} crf {encoder['crf']}" if video else "raw (PNG)",
         "trials": {k: sim[k] for k in ("material", "seed", "width", "height", "fps")},
     }
-
-
-def correct_4class(rows: list[dict]) -> np.ndarray:
-    labels, _ = pooled(rows)
-    preds = np.concatenate([r["test_predictions"] for r in rows]).astype(int)
-    return (preds == labels).astype(float)
 
 
 def main() -> None:
