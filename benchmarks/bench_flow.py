@@ -309,7 +309,8 @@ def emit_datasets(
     """Simulated recorded datasets with raw (PNG) and video (AV1 default) frames, and their prepared copies."""
     from lerobot.datasets import LeRobotDataset
 
-    from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
+    from lerobot_densetact.cli.options import DatasetRef
+    from lerobot_densetact.cli.prepare import PrepareConfig, prepare
     from lerobot_densetact.constants import POSITION_FEATURES, STATE_FEATURES
     from lerobot_densetact.data.labels import format_task
 

@@ -44,7 +44,7 @@ def run(cmd: list[str], timeout: float = 1800) -> str:
 
 
 def make_act(demo: Path, work: Path, detector: Path, steps: int) -> Path:
-    from lerobot_densetact.cli.demo import tracking_off_flag
+    from lerobot_densetact.cli.options import tracking_off_flag
 
     recorded = demo / "data" / "cloth_sim"
     layers = work / "cloth_sim_layers"

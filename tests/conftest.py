@@ -122,7 +122,8 @@ def layer_recording(tmp_path_factory) -> Path:
 def layer_detector(layer_recording) -> Path:
     """A tiny layer_classifier (flow and joints, no wrench) after 8 steps on the prepared recording: all its
     trials hold 1 layer, so it answers 1 layer, which makes the gate's decisions known in advance."""
-    from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
+    from lerobot_densetact.cli.options import DatasetRef
+    from lerobot_densetact.cli.prepare import PrepareConfig, prepare
 
     prepared = prepare(
         PrepareConfig(
@@ -159,7 +160,7 @@ def layer_dataset(layer_recording, layer_detector) -> Path:
     """The recording with ``observation.environment_state`` from the detector and, as lerobot-rollout will
     give it, only the joints' .pos as ``observation.state`` (``densetact add-layers --rollout_state=true``)."""
     from lerobot_densetact.cli.add_layers import AddLayersConfig, add_layers
-    from lerobot_densetact.cli.prepare import DatasetRef
+    from lerobot_densetact.cli.options import DatasetRef
 
     source = DatasetRef("local/layer_sim", layer_recording)
     cfg = AddLayersConfig(source, detector_path=str(layer_detector), rollout_state=True, progress=False)
@@ -171,7 +172,7 @@ def layer_act(layer_dataset) -> Path:
     """A tiny ACT after 4 lerobot-train steps on the tactile images, the joints and the layer feature."""
     import sys
 
-    from lerobot_densetact.cli.demo import tracking_off_flag
+    from lerobot_densetact.cli.options import tracking_off_flag
 
     out = layer_dataset.parent / "act"
     out.mkdir()

@@ -16,7 +16,7 @@ from lerobot_densetact.cli.calibrate_wrench import (
     dataset_pairs,
     main,
 )
-from lerobot_densetact.cli.prepare import DatasetRef
+from lerobot_densetact.cli.options import DatasetRef
 from lerobot_densetact.sim.trial import simulate_trial
 from lerobot_densetact.tactile.wrench import Cropper, WrenchEstimator, WrenchEstimatorConfig
 

@@ -113,7 +113,7 @@ def test_the_training_dataset_is_known_by_its_fingerprint_not_its_name(root, che
     from fixtures.prepared import FixtureSpec, make_prepared_dataset
 
     from lerobot_densetact.cli.evaluate import EvaluateConfig, PolicyRef, evaluate
-    from lerobot_densetact.cli.prepare import DatasetRef
+    from lerobot_densetact.cli.options import DatasetRef
 
     argv = [f"--policy.path={checkpoint}", "--dataset.repo_id=local/small", f"--dataset.root={root}"]
     with pytest.raises(SystemExit):

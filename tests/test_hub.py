@@ -29,7 +29,8 @@ from huggingface_hub.utils import DEFAULT_IGNORE_PATTERNS, filter_repo_objects
 from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.dataset_metadata import CODEBASE_VERSION
 
-from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
+from lerobot_densetact.cli.options import DatasetRef
+from lerobot_densetact.cli.prepare import PrepareConfig, prepare
 from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
 from lerobot_densetact.constants import FLOW_FEATURES
 from lerobot_densetact.data.card import DATASET_TAGS, push_dataset

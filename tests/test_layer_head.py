@@ -134,7 +134,7 @@ def test_add_layers_writes_what_the_live_detector_says_frame_by_frame(
 def test_add_layers_errors_name_the_fix(layer_recording, layer_dataset, layer_detector, capsys):
     from lerobot_densetact.cli.add_layers import AddLayersConfig, add_layers
     from lerobot_densetact.cli.main import main
-    from lerobot_densetact.cli.prepare import DatasetRef
+    from lerobot_densetact.cli.options import DatasetRef
 
     with pytest.raises(SystemExit) as exit_info:
         main(["add-layers", "--dataset.repo_id=local/layer_sim", f"--dataset.root={layer_recording}"])

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from fixtures.recorded import IMAGE_KEYS, make_recorded_dataset, sensor_frames
 
-from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
+from lerobot_densetact.cli.options import DatasetRef
+from lerobot_densetact.cli.prepare import PrepareConfig, prepare
 from lerobot_densetact.constants import (
     FLOW_FEATURES,
     FLOW_SHAPE,

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lerobot_densetact.cli.demo import tracking_off_flag
+from lerobot_densetact.cli.options import tracking_off_flag
 from lerobot_densetact.detector import LayerDetector
 from lerobot_densetact.head.layer_probabilities import LAYER_STEP
 

@@ -398,8 +398,9 @@ def merged_parts(tmp_path_factory) -> tuple[Path, dict[str, Path]]:
 def test_merged_parts_load_prepare_and_keep_their_trials(merged_parts):
     from lerobot.datasets import LeRobotDataset
 
-    from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
-    from lerobot_densetact.cli.simulate import MANIFEST, read_manifest
+    from lerobot_densetact.cli.options import DatasetRef
+    from lerobot_densetact.cli.prepare import PrepareConfig, prepare
+    from lerobot_densetact.data.simulated import MANIFEST, read_manifest
 
     merged, parts = merged_parts
     ds = LeRobotDataset("local/merged", root=merged)

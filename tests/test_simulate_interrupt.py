@@ -15,7 +15,8 @@ import pytest
 from lerobot.datasets import LeRobotDataset
 from test_simulate import small
 
-from lerobot_densetact.cli.simulate import read_manifest, simulate
+from lerobot_densetact.cli.simulate import simulate
+from lerobot_densetact.data.simulated import read_manifest
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
 

@@ -79,7 +79,8 @@ def test_push_to_hub_flags_parse_and_card_is_generated(small_dataset, tmp_path):
 def simulated_cloth(tmp_path_factory):
     """32 short simulated cloth trials (8 a class: 1 rub period) through the robot stack, prepared, split
     3/1/4 a class so that 16 trials are held out."""
-    from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
+    from lerobot_densetact.cli.options import DatasetRef
+    from lerobot_densetact.cli.prepare import PrepareConfig, prepare
     from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
     from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
 

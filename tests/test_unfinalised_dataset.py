@@ -10,7 +10,8 @@ from fixtures.recorded import make_recorded_dataset
 
 from lerobot_densetact.cli.add_layers import AddLayersConfig, add_layers
 from lerobot_densetact.cli.evaluate import EvaluateConfig, PolicyRef, evaluate
-from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
+from lerobot_densetact.cli.options import DatasetRef
+from lerobot_densetact.cli.prepare import PrepareConfig, prepare
 from lerobot_densetact.data.checks import require_finalised
 from lerobot_densetact.errors import DenseTactError
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_densetact.cli.command import run_command
-from lerobot_densetact.cli.prepare import DatasetRef
+from lerobot_densetact.cli.options import DatasetRef
 from lerobot_densetact.errors import DenseTactError
 
 

@@ -18,10 +18,11 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_densetact.cli.command import run_command
+from lerobot_densetact.cli.options import DatasetRef, tracking_off_flag
 from lerobot_densetact.constants import VIDEO_BACKEND
 from lerobot_densetact.errors import DenseTactError
 
@@ -96,18 +97,6 @@ class DemoConfig:
                 raise DenseTactError(f"--{name} must be at least 1, got {getattr(self, name)}.")
 
 
-def tracking_off_flag() -> str:
-    """The ``lerobot-train`` flag that keeps a run off experiment tracking, on the installed LeRobot.
-
-    0.6 logs to Weights & Biases only when asked (``--wandb.enable``). 0.7 logs to Trackio unless told not
-    to, and needs ``lerobot[training]`` for it, which a plugin install does not bring.
-    """
-    from lerobot.configs.train import TrainPipelineConfig
-
-    tracker = "trackio" if "trackio" in {f.name for f in fields(TrainPipelineConfig)} else "wandb"
-    return f"--{tracker}.enable=false"
-
-
 def train_command(
     cfg: DemoConfig, repo_id: str, root: Path, train_episodes: list[int], output_dir: Path
 ) -> list[str]:
@@ -159,7 +148,7 @@ def _say(step: str, command: list[str] | None = None) -> None:
 
 def demo(cfg: DemoConfig) -> dict:
     from lerobot_densetact.cli.evaluate import EvaluateConfig, PolicyRef, evaluate
-    from lerobot_densetact.cli.prepare import DatasetRef, PrepareConfig, prepare
+    from lerobot_densetact.cli.prepare import PrepareConfig, prepare
     from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
     from lerobot_densetact.data.split import load_split
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_densetact.cli.command import run_command
-from lerobot_densetact.cli.prepare import DatasetRef
+from lerobot_densetact.cli.options import DatasetRef
 from lerobot_densetact.errors import DenseTactError
 
 logger = logging.getLogger(__name__)
@@ -119,8 +119,9 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     from lerobot_densetact.eval.checkpoint import write_results_beside_checkpoint
     from lerobot_densetact.eval.metrics import metrics
     from lerobot_densetact.eval.plots import plot_confusion, plot_tsne
-    from lerobot_densetact.eval.predict import WINDOWS, predict_episode
+    from lerobot_densetact.eval.predict import predict_episode
     from lerobot_densetact.policies.layer_classifier.pretrained import load_policy
+    from lerobot_densetact.windows import WINDOWS
 
     if not cfg.policy.path:
         raise DenseTactError("Give the checkpoint with --policy.path=<.../pretrained_model>.")

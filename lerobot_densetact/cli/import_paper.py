@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_densetact.cli.command import run_command
-from lerobot_densetact.cli.prepare import DatasetRef, check_split_flags
+from lerobot_densetact.cli.options import DatasetRef, check_split_flags, tracking_off_flag
 from lerobot_densetact.constants import FLOW_SHAPE, NUM_CLASSES, TACTILE_LEFT, TACTILE_RIGHT
 from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED
 from lerobot_densetact.errors import DenseTactError
@@ -339,8 +339,6 @@ def import_paper(cfg: ImportPaperConfig) -> ImportPaperResult:
 
 def next_commands(repo_id: str, root: Path) -> list[str]:
     """The ``lerobot-train`` and ``densetact evaluate`` lines for the imported dataset."""
-    from lerobot_densetact.cli.demo import tracking_off_flag
-
     train_dir = Path("outputs/train") / repo_id.split("/")[-1]
     dataset = [f"--dataset.repo_id={repo_id}", f"--dataset.root={root}"]
     train = ["lerobot-train", "--policy.type=layer_classifier", *dataset, f"--output_dir={train_dir}"]

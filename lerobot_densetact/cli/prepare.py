@@ -25,27 +25,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_densetact.cli.command import run_command
+from lerobot_densetact.cli.options import DatasetRef, check_split_flags
 from lerobot_densetact.constants import FLOW_FEATURES, FRAME_INTERVAL_FEATURES
 from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.tactile.flow import DEFAULT_FLOW_METHOD
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class DatasetRef:
-    """A local LeRobot dataset, named as lerobot-train names it (``--dataset.repo_id``, ``--dataset.root``)."""
-
-    # Dataset identifier, e.g. `me/cloth`.
-    repo_id: str = ""
-    # Local folder of the dataset (holding meta/info.json). Default: $HF_LEROBOT_HOME/<repo_id>.
-    root: str | None = None
-
-    def require(self) -> None:
-        """Refuse a reference with no repo id, which every command that reads a dataset needs."""
-        if not self.repo_id:
-            raise DenseTactError("--dataset.repo_id is required (and usually --dataset.root).")
 
 
 @dataclass
@@ -90,21 +76,6 @@ class PrepareConfig:
         check_split_flags(self.split_rule, self.split_fractions)
 
 
-def check_split_flags(rule: str, fractions: list[float]) -> None:
-    """``--split_rule`` and ``--split_fractions`` name a split that :func:`make_split` can make."""
-    from lerobot_densetact.data.split import SPLIT_RULES, make_split
-
-    if rule not in SPLIT_RULES:
-        raise DenseTactError(
-            f"--split_rule must be one of {', '.join(SPLIT_RULES)} ({'; '.join(f'{k}: {v}' for k, v in SPLIT_RULES.items())}), "
-            f"got {rule!r}."
-        )
-    try:
-        make_split([0], fractions=fractions, rule=rule)
-    except ValueError as err:
-        raise DenseTactError(f"--split_fractions: {err}") from None
-
-
 def prepare(cfg: PrepareConfig):
     """Read the recorded dataset, write the prepared one, return a :class:`PrepareResult` saying where.
 
@@ -114,7 +85,6 @@ def prepare(cfg: PrepareConfig):
     from lerobot.datasets import LeRobotDatasetMetadata
     from tqdm.auto import tqdm
 
-    from lerobot_densetact.cli.simulate import read_manifest
     from lerobot_densetact.data import checks
     from lerobot_densetact.data.prepare import (
         PROGRESS_PATH,
@@ -127,6 +97,7 @@ def prepare(cfg: PrepareConfig):
         unfinished_message,
         write_flow_dataset,
     )
+    from lerobot_densetact.data.simulated import read_manifest
     from lerobot_densetact.data.storage import check_compression
     from lerobot_densetact.tactile.flow import get_flow_method
 

@@ -11,6 +11,7 @@ LeRobot has finalised it (LeRobot writes a dataset's episode index and its data 
 a dataset killed before that does not load). The finished trials are merged into the root when the run
 ends, fails or is stopped with Ctrl-C; after a SIGKILL they stay in the parts folder, and `--resume=true`
 merges them and records the trials that are missing, with the seeds an uninterrupted run would have used.
+The parts folder, the manifest and the merge are :mod:`lerobot_densetact.data.simulated`.
 
 The trials are recorded class by class (``--order=blocked``, as a person does) or taking turns
 (``--order=interleaved``); with ``--drift`` the sensors drift over the session as the trials go by
@@ -25,7 +26,6 @@ import logging
 import math
 import multiprocessing
 import os
-import re
 import shutil
 import signal
 import sys
@@ -38,7 +38,6 @@ from queue import Empty
 
 from lerobot.configs.video import RGBEncoderConfig
 from lerobot.datasets import LeRobotDataset
-from lerobot.datasets.aggregate import aggregate_datasets
 from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STR
 from lerobot.utils.feature_utils import build_dataset_frame, combine_feature_dicts, hw_to_dataset_features
 from tqdm import tqdm
@@ -47,8 +46,17 @@ from lerobot_densetact.cameras.densetact import DenseTactCameraConfig
 from lerobot_densetact.cli.command import run_command
 from lerobot_densetact.constants import FPS, MAX_LAYERS, VIDEO_BACKEND
 from lerobot_densetact.data.card import check_pushable, push_dataset
-from lerobot_densetact.data.checks import make_room
 from lerobot_densetact.data.labels import format_task
+from lerobot_densetact.data.simulated import (
+    Trial,
+    finish_interrupted_merge,
+    make_room_for_a_new_run,
+    merge_trials,
+    parts_dir,
+    resumable_trials,
+    start_parts,
+    trial_name,
+)
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.robots.densetact_gripper import (
     DenseTactGripper,
@@ -61,19 +69,8 @@ from lerobot_densetact.teleoperators.rubbing import DenseTactRub, DenseTactRubCo
 
 logger = logging.getLogger(__name__)
 RECORDING_CRF = 10
-# In the root's meta/: the settings of the run and the trial of each episode, in episode order, so that
-# `--resume=true` knows which trials a root holds (a task string names the class, not the trial).
-MANIFEST = "densetact_simulate.json"
-# In the parts folder: the settings of the run that writes it, checked by `--resume=true`.
-RUN_FILE = "run.json"
-# LeRobot's aggregation appends each trial to the open data file by reading and rewriting it whole, so a
-# merge costs (trials) x (file size): with LeRobot's 100 MB files, 7 of the 18 minutes of 160 image-holding
-# trials at 128x96 (7.5 MB a trial). Files of a few trials keep the merge linear in the trials.
-MERGE_DATA_FILE_MB = 20
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
-_TRIAL_DIR = re.compile(r"trial_L(\d+)_E(\d+)$")
 ORDERS = ("blocked", "interleaved")
-Trial = tuple[int, int]  # (layers, episode): with the run's seed and material, all that makes a trial
 
 
 @dataclass
@@ -158,13 +155,13 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     """Record the trials of ``cfg`` (or, with ``cfg.resume``, those the root and its parts lack) and merge
     them into the root; a Ctrl-C or an error merges what was finished before it is raised again."""
     root = Path(cfg.dataset.root) if cfg.dataset.root is not None else HF_LEROBOT_HOME / cfg.dataset.repo_id
-    parts = _parts_dir(root)
-    _finish_interrupted_merge(root)
+    parts = parts_dir(root)
+    finish_interrupted_merge(root)
     run = run_settings(cfg)
     if cfg.resume:
-        done = _resumable_trials(root, parts, run)
+        done = resumable_trials(root, parts, run)
     else:
-        _make_room_for_a_new_run(cfg, root)
+        make_room_for_a_new_run(root, cfg.dataset.overwrite)
         done = set()
     all_trials = recording_order(cfg)
     trials = [t for t in all_trials if t not in done]
@@ -173,8 +170,7 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     )  # the AV1 encoder's banner, twice per episode, buries the progress bar
     interrupted = False
     if trials:
-        parts.mkdir(parents=True, exist_ok=True)
-        (parts / RUN_FILE).write_text(json.dumps(run, indent=2))
+        start_parts(parts, run)
         frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
         workers = max(1, min(cfg.num_workers or os.cpu_count() or 1, len(trials)))
         try:
@@ -187,10 +183,10 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
             interrupted = True
         except BaseException:
             # Keep what was finished, then say why it stopped.
-            _merge(cfg.dataset.repo_id, root, all_trials, run)
+            merge_trials(cfg.dataset.repo_id, root, all_trials, run)
             raise
     try:
-        held = _merge(cfg.dataset.repo_id, root, all_trials, run)
+        held = merge_trials(cfg.dataset.repo_id, root, all_trials, run)
     except KeyboardInterrupt:
         print(
             f"\nInterrupted while merging: the finished trials stay in {parts}. Run the same command with "
@@ -254,158 +250,6 @@ def run_settings(cfg: SimulateConfig) -> dict:
     return json.loads(json.dumps(settings, default=str))
 
 
-def _flat(settings: dict, prefix: str = "--") -> dict:
-    out = {}
-    for key, value in settings.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
-def _check_same_run(recorded: dict, now: dict, where: Path) -> None:
-    then, now = _flat(recorded), _flat(now)
-    differ = [
-        f"{k} was {then.get(k)!r}, now {now.get(k)!r}"
-        for k in sorted(then | now)
-        if then.get(k) != now.get(k)
-    ]
-    if differ:
-        raise DenseTactError(
-            f"--resume=true continues a run with the settings it was recorded with ({where}), and these "
-            f"differ: {'; '.join(differ)}. Give the same settings, or record into another --dataset.root."
-        )
-
-
-def _parts_dir(root: Path) -> Path:
-    return root.with_name(f".{root.name}.parts")
-
-
-def _trial_name(trial: Trial) -> str:
-    return f"trial_L{trial[0]}_E{trial[1]:04d}"
-
-
-def _finished_trials(parts: Path) -> dict[Trial, Path]:
-    """The trials whose one-episode dataset is finalised (a folder with the trial's name, not ``.tmp``)."""
-    out = {}
-    if parts.is_dir():
-        for path in parts.iterdir():
-            match = _TRIAL_DIR.match(path.name)
-            if match and (path / "meta" / "info.json").is_file():
-                out[(int(match[1]), int(match[2]))] = path
-    return out
-
-
-def read_manifest(root: Path) -> dict | None:
-    """The run settings and the trial of each episode of a root ``densetact simulate`` wrote, or None."""
-    path = Path(root) / "meta" / MANIFEST
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
-def _manifest_trials(manifest: dict | None) -> list[Trial]:
-    return [(t["layers"], t["episode"]) for t in manifest["trials"]] if manifest else []
-
-
-def _make_room_for_a_new_run(cfg: SimulateConfig, root: Path) -> None:
-    """Refuse to start over a partial run without being told what to do with it: its finished trials are
-    kept with --resume=true or deleted with --dataset.overwrite=true, never deleted silently."""
-    stranded = sorted(root.parent.glob(f".{root.name}.part*"))  # `.parts`, and older versions' `.partN`
-    manifest = read_manifest(root) if root.is_dir() else None
-    if not cfg.dataset.overwrite:
-        if stranded:
-            raise DenseTactError(
-                f"{stranded[0]} holds {len(_finished_trials(_parts_dir(root)))} finished trial(s) of an "
-                f"interrupted `densetact simulate` into {root}. Pass --resume=true to keep them and record "
-                f"the rest, or --dataset.overwrite=true to delete them and start again."
-            )
-        if manifest is not None:
-            raise DenseTactError(
-                f"{root} already holds {len(manifest['trials'])} simulated trial(s). Pass --resume=true to "
-                f"record the trials it lacks, --dataset.overwrite=true to replace it, or choose another "
-                f"--dataset.root."
-            )
-    make_room(
-        root, cfg.dataset.overwrite, overwrite_flag="--dataset.overwrite=true", root_flag="--dataset.root"
-    )
-    for path in stranded:
-        shutil.rmtree(path)
-
-
-def _resumable_trials(root: Path, parts: Path, run: dict) -> set[Trial]:
-    """The trials a partial run finished, in its root and its parts folder; an error where they are not
-    this run's."""
-    done: set[Trial] = set()
-    if root.exists():
-        manifest = read_manifest(root)
-        if manifest is None:
-            raise DenseTactError(
-                f"{root} has no meta/{MANIFEST}, so it was not written by this version of `densetact "
-                f"simulate` and which trials it holds is unknown: --resume=true cannot continue it. Choose "
-                f"another --dataset.root, or pass --dataset.overwrite=true instead to replace it."
-            )
-        _check_same_run(manifest["run"], run, root / "meta" / MANIFEST)
-        done |= set(_manifest_trials(manifest))
-    if (parts / RUN_FILE).is_file():
-        _check_same_run(json.loads((parts / RUN_FILE).read_text()), run, parts / RUN_FILE)
-        done |= set(_finished_trials(parts))
-    return done
-
-
-def _finish_interrupted_merge(root: Path) -> None:
-    """Undo what an interrupt in the middle of :func:`_merge` left: the trials it was merging are still in
-    the parts folder, so the old root is put back and the half-built copy deleted."""
-    replaced, merging = root.with_name(f".{root.name}.replaced"), root.with_name(f".{root.name}.merging")
-    if replaced.exists():
-        if root.exists():
-            shutil.rmtree(replaced)
-        else:
-            replaced.rename(root)
-    shutil.rmtree(merging, ignore_errors=True)
-
-
-def _merge(repo_id: str, root: Path, order: list[Trial], run: dict) -> list[Trial]:
-    """Add the finished trials of the parts folder to the root, after the episodes it holds, in the order of
-    ``order``; return the trials the root holds.
-
-    An interrupt at any point loses nothing and merges nothing twice: the merged dataset is built beside the
-    root and put in its place by renames, its manifest names every trial it holds, and the parts are deleted
-    only after (a part whose trial the root already lists is not merged again)."""
-    parts = _parts_dir(root)
-    manifest = read_manifest(root) if root.exists() else None
-    if root.exists() and manifest is None:
-        raise RuntimeError(f"{root} has no meta/{MANIFEST}; not merging the trials of {parts} into it.")
-    held = _manifest_trials(manifest)
-    finished = _finished_trials(parts)
-    rank = {trial: i for i, trial in enumerate(order)}
-    new = sorted((t for t in finished if t not in held), key=lambda t: (rank.get(t, len(rank)), t))
-    if new:
-        sources = [(repo_id, root)] if manifest else []
-        sources += [(f"{repo_id}_{_trial_name(t)}", finished[t]) for t in new]
-        merging = root.with_name(f".{root.name}.merging")
-        shutil.rmtree(merging, ignore_errors=True)
-        aggregate_datasets(
-            [r for r, _ in sources],
-            repo_id,
-            roots=[p for _, p in sources],
-            aggr_root=merging,
-            data_files_size_in_mb=MERGE_DATA_FILE_MB,
-        )
-        held = held + new
-        (merging / "meta" / MANIFEST).write_text(
-            json.dumps({"run": run, "trials": [{"layers": k, "episode": e} for k, e in held]}, indent=1)
-        )
-        if root.exists():
-            replaced = root.with_name(f".{root.name}.replaced")
-            root.rename(replaced)
-            merging.rename(root)
-            shutil.rmtree(replaced)
-        else:
-            merging.rename(root)
-    shutil.rmtree(parts, ignore_errors=True)  # what is left: merged trials, and the `.tmp` of unfinished ones
-    return held
-
-
 def record_trials(
     cfg: SimulateConfig,
     trials: list[Trial],
@@ -447,7 +291,7 @@ def record_trials(
     teleop.connect()
     try:
         for layers, episode in trials:
-            name = _trial_name((layers, episode))
+            name = trial_name((layers, episode))
             tmp = parts / f"{name}.tmp"
             shutil.rmtree(tmp, ignore_errors=True)
             dataset = LeRobotDataset.create(

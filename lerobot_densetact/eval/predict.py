@@ -14,13 +14,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-# `densetact evaluate --windows=...`: how an episode becomes its one prediction (the model card says which).
-WINDOWS = {
-    "last": "from the window that ends at its last frame (the streaming detector's answer at the trial's end)",
-    "first": "from the window that starts at its frame 0",
-    "all": "the mean of windows every n_frames/2 frames",
-}
-
 
 def window(arrays: dict[str, np.ndarray], start: int, n_frames: int, stride: int) -> dict[str, torch.Tensor]:
     """One window (1, n_frames, ...) from ``start`` with LeRobot's layout: past the end, the last frame

@@ -20,7 +20,7 @@ from huggingface_hub import HfApi, ModelCard, ModelCardData
 from lerobot.configs.train import TRAIN_CONFIG_NAME  # 0.6.1 has it here only
 from lerobot.datasets.dataset_metadata import CODEBASE_VERSION
 
-from lerobot_densetact.eval.predict import WINDOWS
+from lerobot_densetact.windows import WINDOWS
 
 from .configuration_layer_classifier import LAYER_CLASSIFIER, LayerClassifierConfig
 
