@@ -22,8 +22,8 @@ frame, its distance, whether it was armed, and the joints' statistic; a calibrat
 distance, so the same trials are scored under any calibration.
 
 1. Calibration, on unchanged trials of the ``--calibrate`` worlds with seeds of their own: the frame
-   distance's centre, spread and threshold (``calibrate_frame_change``) and the joints' threshold, the
-   largest statistic reached.
+   distance's ratio to its level and the joints' statistic, each the largest reached
+   (``calibrate_threshold``).
 2. Test, on other seeds, in each ``--test`` world: a hit is a first alarm within 1 s after the removal and
    none before it; a false alarm is any alarm in a trial without a change. Rates with 95% Wilson intervals,
    per change (1->0, 2->1, 3->2) and per material, the latency of the hits, and the live loop's achieved
@@ -52,8 +52,7 @@ import numpy as np
 from lerobot_densetact.detector.change import (
     SQUEEZE_CHANNELS,
     ChangeDetector,
-    calibrate_frame_change,
-    calibrate_joint_change,
+    calibrate_threshold,
     watch_frames_and_joints,
 )
 from lerobot_densetact.eval.metrics import wilson_interval
@@ -77,7 +76,7 @@ def lockstep_trial(material: str, layers: int, seed: int, remove_at_s: float | N
     )
     images = {"tactile_left": trial.image_left, "tactile_right": trial.image_right}
     values = np.degrees(trial.joint_pos[:, [0, 2]])  # left_proximal, right_proximal (SQUEEZE_CHANNELS)
-    return {**watch_frames_and_joints(images, values, None), "loop": None}
+    return {"images": images, "values": values, "times_s": None, "loop": None}
 
 
 def live_trial(material: str, layers: int, seed: int, remove_at_s: float | None) -> dict:
@@ -107,7 +106,7 @@ def live_trial(material: str, layers: int, seed: int, remove_at_s: float | None)
             teleop = DenseTactRub(DenseTactRubConfig())
             teleop.start_trial()
             if remove_at_s is not None:  # on the world's clock, which started at connect
-                robot.sim.remove_layer_at_s = robot.sim.world.time_s + remove_at_s
+                robot.sim.schedule_removal(robot.sim.world.time_s + remove_at_s)
             images = {s: [] for s in SENSORS}
             values, times, ticks = [], [], []
             clock = 0.0
@@ -126,10 +125,12 @@ def live_trial(material: str, layers: int, seed: int, remove_at_s: float | None)
         finally:
             robot.disconnect()
     gaps = np.diff(ticks)
-    traces = watch_frames_and_joints(
-        {s: np.stack(v) for s, v in images.items()}, np.array(values), np.array(times)
-    )
-    return {**traces, "loop": {"rate_hz": float(1 / gaps.mean()), "longest_gap_s": float(gaps.max())}}
+    return {
+        "images": {s: np.stack(v) for s, v in images.items()},
+        "values": np.array(values),
+        "times_s": np.array(times),
+        "loop": {"rate_hz": float(1 / gaps.mean()), "longest_gap_s": float(gaps.max())},
+    }
 
 
 def record_trial(material: str, layers: int, seed: int, remove_at_s: float | None) -> dict:
@@ -167,15 +168,49 @@ def record_trial(material: str, layers: int, seed: int, remove_at_s: float | Non
             raise RuntimeError(f"lerobot-record failed:\n{done.stderr[-3000:]}")
         meta = LeRobotDatasetMetadata("local/change", root=root)
         ((images, values, times, _),) = recorded_episodes(meta, root)
-    return {**watch_frames_and_joints(images, values, times), "loop": None}
+    return {"images": images, "values": values, "times_s": times, "loop": None}
 
 
 WORLDS = {"lockstep": lockstep_trial, "live": live_trial, "record": record_trial}
 
 
 def run_trial(job: tuple) -> dict:
-    split, world, material, layers, seed, remove_at_s = job
-    trace = WORLDS[world](material, layers, seed, remove_at_s)
+    split, world, material, layers, seed, remove_at_s, frames_dir = job
+    streams = WORLDS[world](material, layers, seed, remove_at_s)
+    return traced(job, streams)
+
+
+def replayed_trial(path: Path) -> dict:
+    """A trial saved by ``--frames-dir``, through the current detector."""
+    split, world, material, layers, seed = path.stem.split("-")
+    z = np.load(path)
+    removed = float(z["removed_at_s"])
+    job = (split, world, material, int(layers), int(seed), None if np.isnan(removed) else removed, None)
+    times = z["times_s"]
+    streams = {
+        "images": {s: z[f"image_{s}"] for s in SENSORS},
+        "values": z["values"],
+        "times_s": None if times.ndim == 0 else times,
+        "loop": None,
+    }
+    return traced(job, streams)
+
+
+def traced(job: tuple, streams: dict) -> dict:
+    split, world, material, layers, seed, remove_at_s, frames_dir = job
+    if frames_dir:  # every stream the detector reads, to replay it offline
+        name = f"{split}-{world}-{material}-{layers}-{seed}.npz"
+        np.savez_compressed(
+            Path(frames_dir) / name,
+            **{f"image_{s}": v for s, v in streams["images"].items()},
+            values=streams["values"],
+            times_s=np.array(np.nan) if streams["times_s"] is None else streams["times_s"],
+            removed_at_s=np.array(np.nan if remove_at_s is None else remove_at_s),
+        )
+    trace = {
+        **watch_frames_and_joints(streams["images"], streams["values"], streams["times_s"]),
+        "loop": streams["loop"],
+    }
     return {
         "split": split,
         "world": world,
@@ -199,10 +234,8 @@ def fmt(r: dict) -> str:
 def alarms(trial: dict, calibration: dict, by: str) -> np.ndarray:
     """Where the streaming detector with this calibration would alarm (its latch is the first of them)."""
     if by == "frames":
-        score = (np.array(trial["frame_distance"]) - calibration["frame_centre"]) / calibration[
-            "frame_spread"
-        ]
-        return np.array(trial["armed"]) & (np.nan_to_num(score, nan=-np.inf) > calibration["frame_threshold"])
+        score = np.nan_to_num(np.array(trial["frame_statistic"], float), nan=-np.inf)
+        return np.array(trial["armed"]) & (score > calibration["frame_ratio_threshold"])
     stat = np.nan_to_num(np.array(trial["joint_statistic"]), nan=-np.inf)
     return np.array(trial["joint_armed"]) & (stat > calibration["joint_threshold"])
 
@@ -211,10 +244,19 @@ def score(trials: list[dict], calibration: dict, by: str) -> dict:
     hits: dict[str, list[bool]] = {}
     latency: list[float] = []
     false_alarms: list[bool] = []
+    quiet_peaks: list[float] = []  # an unchanged trial's largest armed statistic, over the threshold
+    key, threshold = (
+        ("frame_statistic", calibration["frame_ratio_threshold"])
+        if by == "frames"
+        else ("joint_statistic", calibration["joint_threshold"])
+    )
     for trial in trials:
         alarm, t = alarms(trial, calibration, by), np.array(trial["time_s"])
         if trial["removed_at_s"] is None:
             false_alarms.append(bool(alarm.any()))
+            armed = np.array(trial["armed" if by == "frames" else "joint_armed"])
+            watched = np.array(trial[key], float)[armed]
+            quiet_peaks.append(float(np.nanmax(watched, initial=-np.inf)) / threshold)
             continue
         removed = trial["removed_at_s"]
         after = (t >= removed) & (t < removed + WITHIN_S)
@@ -227,6 +269,10 @@ def score(trials: list[dict], calibration: dict, by: str) -> dict:
         "changes": {k: rate(sum(v), len(v)) for k, v in sorted(hits.items())},
         "all_changes": rate(sum(every), len(every)),
         "false_alarms": rate(sum(false_alarms), len(false_alarms)),
+        "unchanged_peak_over_threshold": {
+            "p50": float(np.median(quiet_peaks)) if quiet_peaks else None,
+            "max": float(np.max(quiet_peaks)) if quiet_peaks else None,
+        },
         "latency_s": {
             "p50": float(np.median(latency)) if latency else None,
             "max": float(np.max(latency)) if latency else None,
@@ -239,7 +285,9 @@ def main() -> None:
     parser.add_argument(
         "--calibrate", default="lockstep,live", help="worlds whose unchanged trials calibrate"
     )
-    parser.add_argument("--test", default="live,record", help="worlds tested, on seeds of their own")
+    parser.add_argument(
+        "--test", default="live,record", help="worlds tested, on seeds of their own ('': calibrate only)"
+    )
     parser.add_argument(
         "--calibration-seeds", type=int, default=10, help="unchanged trials a class and world"
     )
@@ -248,12 +296,18 @@ def main() -> None:
     parser.add_argument("--out", default="change", help="results/<out>.{json,md}")
     parser.add_argument("--workers", type=int, default=3, help="trials at once (a live trial is real time)")
     parser.add_argument("--trials-file", default=None, help="also write every trial's trace here (JSON)")
+    parser.add_argument("--frames-dir", default=None, help="also save every trial's streams here (npz)")
+    parser.add_argument(
+        "--replay",
+        default=None,
+        help="score the trials a --frames-dir run saved in this folder under the current detector, running none",
+    )
     parser.add_argument(
         "--test-seed-shift", type=int, default=0, help="added to the test seeds' bases: a fresh test set"
     )
     args = parser.parse_args()
     materials = args.materials.split(",")
-    calibrate, test = args.calibrate.split(","), args.test.split(",")
+    calibrate, test = args.calibrate.split(","), [w for w in args.test.split(",") if w]
     t_start, load0 = time.time(), os.getloadavg()
 
     jobs = []
@@ -261,7 +315,7 @@ def main() -> None:
         for world in calibrate:
             base = SEED_BASES["calibration"][world]
             jobs += [
-                ("calibration", world, material, layers, base + seed, None)
+                ("calibration", world, material, layers, base + seed, None, args.frames_dir)
                 for layers in range(4)
                 for seed in range(args.calibration_seeds)
             ]
@@ -270,13 +324,21 @@ def main() -> None:
             rng = np.random.default_rng(base)
             for layers in range(4):
                 for seed in range(args.test_seeds):
-                    jobs.append(("test", world, material, layers, base + seed, None))
+                    jobs.append(("test", world, material, layers, base + seed, None, args.frames_dir))
                     if layers:
                         removed = round(float(rng.uniform(*WATCHED)), 3)
-                        jobs.append(("test", world, material, layers, base + 5_000 + seed, removed))
-    print(f"{len(jobs)} trials on {args.workers} worker(s)...", flush=True)
-    with ProcessPoolExecutor(args.workers) as pool:
-        trials = list(pool.map(run_trial, jobs))
+                        jobs.append(
+                            ("test", world, material, layers, base + 5_000 + seed, removed, args.frames_dir)
+                        )
+    if args.replay:
+        saved = sorted(Path(args.replay).glob("*.npz"))
+        print(f"replaying {len(saved)} saved trials on {args.workers} worker(s)...", flush=True)
+        with ProcessPoolExecutor(args.workers) as pool:
+            trials = list(pool.map(replayed_trial, saved))
+    else:
+        print(f"{len(jobs)} trials on {args.workers} worker(s)...", flush=True)
+        with ProcessPoolExecutor(args.workers) as pool:
+            trials = list(pool.map(run_trial, jobs))
     print(f"ran in {time.time() - t_start:.0f} s", flush=True)
 
     report: dict = {
@@ -300,18 +362,15 @@ def main() -> None:
     }
     for material in materials:
         unchanged = [t for t in trials if t["split"] == "calibration" and t["material"] == material]
-        centre, spread, threshold = calibrate_frame_change(
-            [np.array(t["frame_distance"]) for t in unchanged], [np.array(t["armed"]) for t in unchanged]
-        )
-        joint = calibrate_joint_change(
-            [np.array(t["joint_statistic"], float) for t in unchanged],
-            [np.array(t["joint_armed"]) for t in unchanged],
-        )
         calibration = {
-            "frame_centre": centre,
-            "frame_spread": spread,
-            "frame_threshold": threshold,
-            "joint_threshold": joint,
+            "frame_ratio_threshold": calibrate_threshold(
+                [np.array(t["frame_statistic"], float) for t in unchanged],
+                [np.array(t["armed"]) for t in unchanged],
+            ),
+            "joint_threshold": calibrate_threshold(
+                [np.array(t["joint_statistic"], float) for t in unchanged],
+                [np.array(t["joint_armed"]) for t in unchanged],
+            ),
         }
         report["calibration"][material] = calibration
         for world in test:
@@ -345,14 +404,11 @@ def main() -> None:
         "seeds of their own. A hit is the first alarm within 1 s after the removal, none before. Rates with 95% "
         "Wilson intervals.",
         "",
-        "| material | frame centre | spread | threshold (spreads) | joint threshold |",
-        "|---|---|---|---|---|",
+        "| material | frame ratio threshold | joint threshold |",
+        "|---|---|---|",
     ]
     for material, c in report["calibration"].items():
-        lines.append(
-            f"| {material} | {c['frame_centre']:.3f} | {c['frame_spread']:.3f} | {c['frame_threshold']:.2f} | "
-            f"{c['joint_threshold']:.2f} |"
-        )
+        lines.append(f"| {material} | {c['frame_ratio_threshold']:.3f} | {c['joint_threshold']:.3f} |")
     lines.append("")
     for by in ("frames", "joints"):
         what = (
@@ -363,18 +419,22 @@ def main() -> None:
         lines += [f"## {what}", ""]
         keys = sorted({k for r in report["test"].values() for k in r[by]["changes"]})
         lines.append(
-            "| material / world | " + " | ".join(keys) + " | all changes | false alarms | latency p50 / max |"
+            "| material / world | "
+            + " | ".join(keys)
+            + " | all changes | false alarms | unchanged peak / threshold (p50, max) | latency p50 / max |"
         )
-        lines.append("|---|" + "---|" * (len(keys) + 3))
+        lines.append("|---|" + "---|" * (len(keys) + 4))
         for name, r in report["test"].items():
             m = r[by]
             lat = m["latency_s"]
             latency = f"{lat['p50']:.2f} s / {lat['max']:.2f} s" if lat["p50"] is not None else "-"
             cells = [fmt(m["changes"][k]) if k in m["changes"] else "-" for k in keys]
+            quiet = m["unchanged_peak_over_threshold"]
+            peaks = f"{quiet['p50']:.2f}, {quiet['max']:.2f}" if quiet["p50"] is not None else "-"
             lines.append(
                 f"| {name} | "
                 + " | ".join(cells)
-                + f" | {fmt(m['all_changes'])} | {fmt(m['false_alarms'])} | {latency} |"
+                + f" | {fmt(m['all_changes'])} | {fmt(m['false_alarms'])} | {peaks} | {latency} |"
             )
         lines.append("")
     if report["loop"]:

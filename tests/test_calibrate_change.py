@@ -40,27 +40,38 @@ def test_the_calibration_is_the_unchanged_frames_and_loads_into_the_detector(
     assert "Only 3 episodes" in done.stdout  # too few to trust the tail, and it says so
     calibration = ChangeCalibration.load(out)
 
-    # Independently: the recording is on the 10 Hz grid, so one period earlier is exactly P frames back;
-    # the distance is the larger sensor's mean absolute difference of the 64x48 grey frames.
+    # Independently: the recording is on the 10 Hz grid, so one period earlier is exactly P frames back and
+    # the path there runs through frames i-P-1, i-P, i-P+1; the distance is the larger sensor's mean
+    # absolute difference of the 64x48 grey frame from the nearest point of that path, over its median of
+    # the previous 2 s.
     protocol = DenseTactRubConfig(**LAYER_TRIAL).protocol
     probe = ChangeDetector([], protocol=protocol)
     period = round(protocol.rub_period_s * 10)
-    pooled = []
+
+    def from_segment(x, a, b):
+        lam = np.clip(np.sum((x - a) * (b - a)) / np.sum((b - a) ** 2), 0, 1)
+        return np.abs(x - (a + lam * (b - a))).mean()
+
+    ratios = []
     path = next((layer_recording / "data").glob("*/*.parquet"))
     for episode in range(3):
         grey = {
             s: np.stack([small_grey(f) for f in iter_image_frames(path, f"observation.images.{s}", episode)])
             for s in TACTILE_SENSORS
         }
-        t = np.arange(len(grey[TACTILE_SENSORS[0]])) / 10
+        n = len(grey[TACTILE_SENSORS[0]])
+        distance = np.full(n, np.nan)
+        for i in range(period + 1, n):
+            j = i - period
+            distance[i] = max(
+                min(from_segment(g[i], g[j - 1], g[j]), from_segment(g[i], g[j], g[j + 1]))
+                for g in grey.values()
+            )
+        t = np.arange(n) / 10
         for i in np.flatnonzero((t >= probe.armed_from_s - 1e-9) & (t < probe.armed_until_s)):
-            pooled.append(max(np.abs(g[i] - g[i - period]).mean() for g in grey.values()))
-    pooled = np.array(pooled)
-    assert len(pooled) > 10
-    assert calibration.frame_centre == pytest.approx(np.median(pooled), rel=1e-5)
-    assert calibration.frame_spread == pytest.approx(pooled.std(), rel=1e-4)
-    expected = (pooled.max() - np.median(pooled)) / pooled.std()
-    assert calibration.frame_threshold == pytest.approx(expected, rel=1e-4)
+            ratios.append(distance[i] / np.median(distance[i - 20 : i]))
+    assert len(ratios) > 10
+    assert calibration.frame_ratio_threshold == pytest.approx(max(ratios), rel=1e-4)
 
     detector = LayerDetector.from_pretrained(layer_detector, protocol=protocol, change_calibration=out)
     frame = {s: np.zeros((96, 128, 3), np.uint8) for s in TACTILE_SENSORS}
@@ -78,6 +89,6 @@ def test_bad_input_is_named(layer_recording, tmp_path):
         f"--output={tmp_path}/c.json",
     )
     assert done.returncode == 2 and "shorter than a trial's rub plus one period" in done.stderr, done.stderr
-    (tmp_path / "bad.json").write_text(json.dumps({"frame_centre": 1.0}))
+    (tmp_path / "bad.json").write_text(json.dumps({"frame_centre": 1.0}))  # an older version's
     with pytest.raises(Exception, match="is no change calibration"):
         LayerDetector.from_pretrained(Path("unused"), change_calibration=tmp_path / "bad.json")

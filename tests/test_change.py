@@ -15,9 +15,11 @@ from lerobot_densetact.constants import (
 )
 from lerobot_densetact.detector import ChangeDetector, LayerDetector
 from lerobot_densetact.detector.change import (
+    CALIBRATIONS,
+    LEVEL_WINDOW_S,
     SQUEEZE_CHANNELS,
     ChangeCalibration,
-    calibrate_frame_change,
+    calibrate_threshold,
     watch_trial,
 )
 from lerobot_densetact.errors import DenseTactError
@@ -35,9 +37,9 @@ MOTORS = list(SQUEEZE_CHANNELS)
 RUB, RELEASE = PAPER.phase_starts["rub"], PAPER.phase_starts["release"]
 REMOVE_AT_S = 17.05  # 8.55 s into the paper's 16 s rub, inside the part the detector watches
 # The joints' threshold as lockstep trials alone calibrate it (bench_change.py --calibrate lockstep): these
-# tests run lockstep trials. The built-in one is also calibrated on live trials, whose rub is less regular.
+# tests run lockstep trials. The built-in one is calibrated on live trials, whose rub is less regular.
 LOCKSTEP = ChangeCalibration(
-    joint_threshold=1.0, frame_centre=0.585, frame_spread=0.224, frame_threshold=1.05
+    joint_threshold=1.0, frame_ratio_threshold=CALIBRATIONS["cloth"].frame_ratio_threshold
 )
 
 
@@ -115,18 +117,22 @@ def test_only_the_rub_after_one_period_is_watched():
 
 
 def _periodic_frames(phase_t: np.ndarray, removed_at_s: float | None = None) -> dict[str, np.ndarray]:
-    """Synthetic frames whose brightness follows the rub's phase at ``phase_t`` (a 4 s period), plus a
-    patch that appears once the stack has changed."""
+    """Synthetic frames whose brightness follows the rub's phase at ``phase_t`` (a 4 s period), with a
+    camera's noise (2 grey levels), plus a patch that appears once the stack has changed."""
+    rng = np.random.default_rng(1)
     frames = np.zeros((len(phase_t), 48, 64, 3), np.uint8)
     for i, ti in enumerate(phase_t):
-        frames[i] = round(100 + 20 * np.sin(2 * np.pi * ti / PAPER.rub_period_s))
+        level = 100 + 20 * np.sin(2 * np.pi * ti / PAPER.rub_period_s) + rng.normal(0, 2, (48, 64, 1))
+        frames[i] = np.clip(np.round(level), 0, 255).astype(np.uint8)
         if removed_at_s is not None and ti >= removed_at_s:
             frames[i, 10:30, 10:30] = 250
     return {"left": frames, "right": frames.copy()}
 
 
-# A calibration for the synthetic frames: a frame more than 4 grey levels from the period before is a change.
-SYNTHETIC = ChangeCalibration(joint_threshold=1.0, frame_centre=0.0, frame_spread=1.0, frame_threshold=4.0)
+# A calibration for the synthetic frames: a distance three times its level is a change.
+SYNTHETIC = ChangeCalibration(joint_threshold=1.0, frame_ratio_threshold=3.0)
+# The synthetic noise alone puts two frames of the same phase about 2.3 grey levels apart.
+SAME_PHASE = 4.0
 
 
 @pytest.mark.parametrize("rate_hz", [10.0, 30.0])
@@ -139,10 +145,10 @@ def test_frames_are_compared_by_their_time_not_their_count(rate_hz):
     detector = ChangeDetector([], calibration=SYNTHETIC)
     trace = watch_trial(detector, _periodic_frames(t), None, t)
     assert trace["armed"].sum() > 50 and detector.change is None
-    assert np.nanmax(trace["frame_distance"][trace["armed"]]) < 4.0
-    if rate_hz != 10.0:  # taken to be on the 10 Hz grid, 40 frames back is another phase: alarms
+    assert np.nanmax(trace["frame_distance"][trace["armed"]]) < SAME_PHASE
+    if rate_hz != 10.0:  # taken to be on the 10 Hz grid, 40 frames back is another phase
         on_grid = watch_trial(ChangeDetector([], calibration=SYNTHETIC), _periodic_frames(t), None, None)
-        assert np.nanmax(on_grid["frame_distance"][on_grid["armed"]]) > 4.0
+        assert np.nanmax(on_grid["frame_distance"][on_grid["armed"]]) > 2 * SAME_PHASE
     # And a real change is seen, at its time.
     removed = 17.3
     trace = watch_trial(detector, _periodic_frames(t, removed), None, t)
@@ -156,19 +162,20 @@ def test_a_stalled_loop_is_no_change():
     t = np.arange(0, PAPER.trial_s, 0.1)
     t = t[(t < 16.0) | (t >= 16.6)]  # no frame while the loop stalled
     catching_up = (t >= 16.6) & (t < 16.9)
-    frames = _periodic_frames(np.where(catching_up, t - 0.3, t))
+    frames = _periodic_frames(np.where(catching_up, t - 0.5, t))
     detector = ChangeDetector([], calibration=SYNTHETIC)
     trace = watch_trial(detector, frames, None, t)
     assert detector.change is None, f"false alarm at {detector.change.time_s:.2f} s"
     spoiled = (t >= 16.6) & (t < 17.1) | (t >= 20.6) & (t < 21.1)
     assert not trace["armed"][spoiled].any() and trace["armed"][(t > 21.2) & (t < RELEASE)].all()
-    assert np.nanmax(np.where(spoiled, trace["frame_distance"], np.nan)) > 4.0  # what the rule kept out
+    kept_out = np.nanmax(np.where(spoiled, trace["frame_statistic"], np.nan))
+    assert kept_out > SYNTHETIC.frame_ratio_threshold  # what the rule kept out would have alarmed
 
 
 def test_a_calibration_round_trips_and_a_bad_file_is_named(tmp_path):
     path = SYNTHETIC.save(tmp_path / "change.json")
     assert ChangeCalibration.load(path) == SYNTHETIC
-    (tmp_path / "bad.json").write_text('{"frame_centre": 1}')
+    (tmp_path / "bad.json").write_text('{"joint_threshold": 1, "frame_centre": 0.6}')  # an older version's
     with pytest.raises(ValueError, match="bad.json is no change calibration.*calibrate-change"):
         ChangeCalibration.load(tmp_path / "bad.json")
 
@@ -223,22 +230,25 @@ def test_the_tactile_frames_see_a_sheet_pulled_out_where_the_joints_barely_move(
     assert REMOVE_AT_S <= changed.t[change.frame] < REMOVE_AT_S + 1.0
     trace = watch_trial(frames_only, {"left": same.image_left, "right": same.image_right})
     assert frames_only.change is None, f"false alarm, score {np.nanmax(trace['frame_statistic']):.2f}"
-    cal = frames_only.calibration
-    np.testing.assert_allclose(
-        trace["frame_statistic"], (trace["frame_distance"] - cal.frame_centre) / cal.frame_spread
-    )
+    # The score is the distance over its median of the previous 2 s (on this 10 Hz grid, 20 frames).
+    d, t = trace["frame_distance"], trace["time_s"]
+    for i in np.flatnonzero(np.isfinite(trace["frame_statistic"]))[::25]:
+        level = np.median(
+            [d[j] for j in range(i) if t[j] > t[i] - LEVEL_WINDOW_S - 0.05 and np.isfinite(d[j])]
+        )
+        assert trace["frame_statistic"][i] == pytest.approx(d[i] / level)
 
 
-def test_frame_calibration_is_the_unchanged_trials_largest_score():
+def test_a_threshold_is_the_unchanged_trials_largest_armed_statistic():
     rng = np.random.default_rng(0)
-    distances = [rng.normal(1.0, 0.2, 100) for _ in range(4)]
-    masks = [np.arange(100) >= 50 for _ in distances]
-    centre, spread, threshold = calibrate_frame_change(distances, masks)
-    armed = np.concatenate([d[50:] for d in distances])
-    assert centre == pytest.approx(np.median(armed)) and spread == pytest.approx(armed.std())
-    assert threshold == pytest.approx((armed.max() - centre) / spread)
+    statistics = [rng.normal(1.0, 0.2, 100) for _ in range(4)]
+    statistics[0][60] = np.nan  # undefined where there was no reference
+    statistics[1][10] = 9.0  # not armed: not counted
+    masks = [np.arange(100) >= 50 for _ in statistics]
+    armed = np.concatenate([s[50:] for s in statistics])
+    assert calibrate_threshold(statistics, masks) == pytest.approx(np.nanmax(armed))
     with pytest.raises(ValueError, match="No armed frames"):
-        calibrate_frame_change(distances, [np.zeros(100, bool) for _ in distances])
+        calibrate_threshold(statistics, [np.zeros(100, bool) for _ in statistics])
 
 
 def test_the_layer_detector_reports_the_change_and_unsettles(small_checkpoint, trials):

@@ -3,19 +3,18 @@
     densetact calibrate-change --dataset.repo_id=me/cloth_layers --dataset.root=data/cloth_layers \\
         --output=outputs/change/cloth.json
 
-The change detector (``detector/change.py``) scores each tactile frame's distance from the frames one rub
-period earlier against what unchanged trials give. Its built-in calibrations are the simulated sensor's;
+The change detector (``detector/change.py``) scores each tactile frame's distance from the path the frames
+traced one rub period earlier, as a ratio to its own recent level, against what unchanged trials give. Its built-in calibrations are the simulated sensor's;
 yours differ with the camera, its size, its lighting and the material. Record trials in which the stack
 stays as it is (``lerobot-record`` with the ``densetact_rub`` teleoperator, at the size and rate you will run
 the detector at), then run this: every episode goes through the streaming detector frame by frame, placed
 in time by its recorded frame intervals, exactly as the live detector runs, and the calibration is the
-distance's centre, spread and the largest score any of them reached (and the joints' largest statistic).
+largest ratio any of them reached (and the joints' largest statistic).
 Load it with ``LayerDetector.from_pretrained(..., change_calibration=path)`` or the gate's
 ``--policy.change_calibration=path``.
 
-The frames are read back from the recording's video, whose compression adds a little to every distance,
-so a calibration made on video errs toward fewer false alarms when the detector sees the camera's raw
-frames.
+The frames are read back from the recording's video. Its compression adds a little to every distance,
+and the ratio to the distance's own level takes most of that out.
 """
 
 from __future__ import annotations
@@ -99,8 +98,7 @@ def calibrate_change(cfg: CalibrateChangeConfig) -> CalibrateChangeResult:
     from lerobot_densetact.data import checks
     from lerobot_densetact.detector.change import (
         ChangeCalibration,
-        calibrate_frame_change,
-        calibrate_joint_change,
+        calibrate_threshold,
         watch_frames_and_joints,
     )
 
@@ -122,19 +120,19 @@ def calibrate_change(cfg: CalibrateChangeConfig) -> CalibrateChangeResult:
         )
     ]
     try:
-        centre, spread, threshold = calibrate_frame_change(
-            [t["frame_distance"] for t in traces], [t["armed"] for t in traces]
+        frame_ratio_threshold = calibrate_threshold(
+            [t["frame_statistic"] for t in traces], [t["armed"] for t in traces]
         )
     except ValueError as e:
         raise DenseTactError(
             f"{e} The episodes of {root} are shorter than a trial's rub plus one period: record whole trials "
             "(--dataset.episode_time_s covering DenseTactRubConfig.trial_s)."
         ) from None
-    joint_threshold = calibrate_joint_change(
+    joint_threshold = calibrate_threshold(
         [t["joint_statistic"] for t in traces], [t["joint_armed"] for t in traces]
     )
     calibration = ChangeCalibration(
-        joint_threshold=joint_threshold, frame_centre=centre, frame_spread=spread, frame_threshold=threshold
+        joint_threshold=joint_threshold, frame_ratio_threshold=frame_ratio_threshold
     )
     path = calibration.save(cfg.output)
     armed_frames = int(sum(int(t["armed"].sum()) for t in traces))
@@ -145,8 +143,8 @@ def summary(result: CalibrateChangeResult) -> str:
     c = result.calibration
     lines = [
         f"Change calibration from {result.episodes} unchanged episodes ({result.armed_frames} frames watched) "
-        f"in {result.seconds:.0f} s: frame distance centre {c.frame_centre:.3f}, spread {c.frame_spread:.3f}, "
-        f"threshold {c.frame_threshold:.2f} spreads; joints {c.joint_threshold:.2f}.",
+        f"in {result.seconds:.0f} s: frames {c.frame_ratio_threshold:.3f} (the frame distance over its level), "
+        f"joints {c.joint_threshold:.3f}.",
         f"Written to {result.path}. Use it with LayerDetector.from_pretrained(..., change_calibration='{result.path}') "
         f"or lerobot-rollout --policy.change_calibration={result.path}.",
     ]

@@ -15,13 +15,18 @@ them, else the caller's clock, else the frame count over ``fps``), and compared 
 neither the frames just after it nor those a period later (whose reference it spoiled) are judged.
 
 **Frames** (the default, whenever the detector is given them). The frame distance is the mean absolute
-difference of 64x48 grey frames, the smallest over the reference frames, the larger of the two sensors',
-scored against the distance's centre and spread on unchanged trials. A live rub is less regular than a
-lockstep one (the 10 Hz goal steps land at jittered times, the slips at a reversal move with them), so
-the distance's spread and threshold are calibrated on live unchanged trials as well as lockstep ones
-(``benchmarks/bench_change.py``). The distance depends on the camera, its resolution and its lighting, so
-the calibration is per material (:class:`ChangeCalibration`, :func:`calibrate_frame_change`, ``densetact
-calibrate-change`` on a user's own recordings); the defaults are the simulated sensor's.
+difference of 64x48 grey frames from the path the sensor traced one period earlier: the straight segments
+between consecutive frames within ``PATH_SPAN`` frame intervals of that time, the nearest point of the
+nearest segment. A live rub runs on the loop's ticks: each commanded step lands when its tick does, and a
+30 Hz camera's latest frame is up to 33 ms old, so the frame nearest in time to one period earlier is at a
+slightly different phase of the rub. Where the fingers move fastest that alone moved the nearest frame by
+more than any slip did (live unchanged trials alarmed at the rub's mid-stroke); the path between the
+neighbouring frames holds the phase the present frame is at. The larger of the two sensors' distances is
+then divided by its own median over the previous ``LEVEL_WINDOW_S``: the sensor's noise and lighting set
+the distance's level, which differs between trials and cameras, and a change raises the distance well above
+its level for the whole period after it. The ratio's threshold is the largest that unchanged trials reach
+(:func:`calibrate_threshold`, ``densetact calibrate-change`` on a user's own recordings, per material:
+:class:`ChangeCalibration`); the defaults are the simulated sensor's, calibrated on live trials.
 
 **Joints** (without frames, e.g. state vectors from a prepared dataset): the proximal joints' positions,
 how far the fingers have closed on the stack. Each residual against one period earlier is scored against
@@ -66,10 +71,21 @@ TRANSIENT_S = 0.25
 # Frames are compared as grey images of this size (width, height): small enough to cost nothing, large
 # enough to keep the contact patch.
 FRAME_SIZE = (64, 48)
-# A reference frame is one within this many frame intervals of one period earlier. Over half an interval,
-# so that a loop on time always has one; under one, so that a frame a step away (another rub phase) is
-# not taken for it.
+# The joints' reference is the frame nearest one period earlier within this many frame intervals. Over
+# half an interval, so that a loop on time always has one; under one, so that a frame a step away
+# (another rub phase) is not taken for it.
 MATCH_TOLERANCE = 0.6
+# The frames' reference is the path through the frames within this many frame intervals of one period
+# earlier: the segments on either side of that time, and no further (bench_change.py's dev trials: a
+# span of 1.5 let unchanged frames match a neighbouring phase and alarmed more, not less).
+PATH_SPAN = 1.0
+# The frame distance is judged against its median over this window (at least LEVEL_FRAMES of it); grey
+# levels below DISTANCE_FLOOR are no noise any camera has, so a perfectly still image does not divide by 0.
+LEVEL_WINDOW_S = 2.0
+LEVEL_FRAMES = 5
+DISTANCE_FLOOR = 0.01
+# Times that differ by less than a microsecond are the same time (sums of frame intervals round).
+SAME_TIME_S = 1e-6
 # A hole longer than this many frame intervals is a stall of the loop; the frames within STALL_SETTLE_S
 # after it, and those whose reference lies there, are not judged.
 STALL_INTERVALS = 1.5
@@ -78,13 +94,11 @@ STALL_SETTLE_S = 0.5
 
 @dataclass(frozen=True)
 class ChangeCalibration:
-    """One material's thresholds, from trials without a change: the joints' largest statistic, and the
-    frame distance's centre, spread and largest score (:func:`calibrate_frame_change`)."""
+    """One material's thresholds, from trials without a change (:func:`calibrate_threshold`): the largest
+    that the joints' statistic and the frame distance's ratio to its level reached."""
 
     joint_threshold: float
-    frame_centre: float
-    frame_spread: float
-    frame_threshold: float
+    frame_ratio_threshold: float
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -100,24 +114,19 @@ class ChangeCalibration:
             return cls(**{k: float(values[k]) for k in cls.__dataclass_fields__})
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise ValueError(
-                f"{path} is no change calibration ({type(e).__name__}: {e}): write one with "
-                "`densetact calibrate-change` on unchanged trials."
+                f"{path} is no change calibration ({type(e).__name__}: {e}; an older version's file has no "
+                "frame_ratio_threshold): write one with `densetact calibrate-change` on unchanged trials."
             ) from None
 
 
-# The simulated sensor's, per material, the thresholds rounded up. Cloth: `benchmarks/bench_change.py
-# --calibrate lockstep,live` (results/change.md) on 40 live and 40 lockstep unchanged trials, seeds of their
-# own, frames rendered at 128x96. Paper: lockstep trials only (an earlier run of the same benchmark), not
-# yet calibrated live. Per material because paper's slips at a reversal differ from period to period and set a threshold
-# that hid cloth's hardest change. On hardware, calibrate your own (`densetact calibrate-change`): your
-# camera, its size and its lighting are not the simulator's.
+# The simulated sensor's, per material, as `benchmarks/bench_change.py --calibrate live` finds them
+# (results/change.md): the largest each statistic reached on 40 live unchanged trials (10 a class, seeds of
+# their own), frames rendered at 128x96. Per material because paper's slips at a reversal differ from
+# period to period. On hardware, calibrate your own (`densetact calibrate-change`): your camera, its size and
+# its lighting are not the simulator's.
 CALIBRATIONS: dict[str, ChangeCalibration] = {
-    "cloth": ChangeCalibration(
-        joint_threshold=1.0, frame_centre=0.665, frame_spread=0.127, frame_threshold=13.0
-    ),
-    "paper": ChangeCalibration(
-        joint_threshold=1.72, frame_centre=0.587, frame_spread=0.293, frame_threshold=8.78
-    ),
+    "cloth": ChangeCalibration(joint_threshold=1.0, frame_ratio_threshold=3.0),
+    "paper": ChangeCalibration(joint_threshold=1.72, frame_ratio_threshold=3.0),
 }
 
 
@@ -148,27 +157,29 @@ def small_grey(image: np.ndarray) -> np.ndarray:
     return cv2.resize(grey, FRAME_SIZE, interpolation=cv2.INTER_AREA).astype(np.float32)
 
 
-def calibrate_frame_change(
-    distances: list[np.ndarray], armed: list[np.ndarray]
-) -> tuple[float, float, float]:
-    """(centre, spread, threshold) for the frame distance from unchanged trials: the median and standard
-    deviation of their armed frames' distances (pooled), and the largest score any reached.
-    ``distances``: one (T,) array per trial (:attr:`ChangeDetector.frame_distance` frame by frame);
-    ``armed``: the matching boolean masks (:attr:`ChangeDetector.armed`)."""
-    pooled = np.concatenate([d[a] for d, a in zip(distances, armed, strict=True)])
-    pooled = pooled[np.isfinite(pooled)]
-    if pooled.size == 0:
+def segment_distance(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Mean absolute difference of ``x`` from the nearest point (in the least-squares sense) of the straight
+    segment from ``a`` to ``b``."""
+    d = b - a
+    dd = float(np.vdot(d, d))
+    lam = 0.0 if dd == 0.0 else min(max(float(np.vdot(x - a, d)) / dd, 0.0), 1.0)
+    return float(np.abs(x - a - lam * d).mean())
+
+
+def path_distance(x: np.ndarray, path: list[np.ndarray]) -> float:
+    """``x``'s distance from the path through ``path``'s frames (two or more), in order."""
+    return min(segment_distance(x, a, b) for a, b in zip(path[:-1], path[1:], strict=True))
+
+
+def calibrate_threshold(statistics: list[np.ndarray], armed: list[np.ndarray]) -> float:
+    """A threshold from unchanged trials: the largest statistic any armed frame reached. ``statistics``: one
+    (T,) array per trial (:attr:`ChangeDetector.frame_statistic` or :attr:`ChangeDetector.statistic`,
+    frame by frame, as :func:`watch_trial` returns them); ``armed``: the matching boolean masks."""
+    reached = np.concatenate([s[a] for s, a in zip(statistics, armed, strict=True)])
+    reached = reached[np.isfinite(reached)]
+    if reached.size == 0:
         raise ValueError("No armed frames to calibrate on: give whole trials that reach the rub's end.")
-    centre, spread = float(np.median(pooled)), float(pooled.std()) or 1e-6
-    return centre, spread, float(((pooled - centre) / spread).max())
-
-
-def calibrate_joint_change(statistics: list[np.ndarray], armed: list[np.ndarray]) -> float:
-    """The joints' threshold from unchanged trials: the largest statistic any armed frame reached (0 where
-    none was defined). ``statistics``: one (T,) array per trial (:attr:`ChangeDetector.statistic` frame by
-    frame); ``armed``: the matching boolean masks."""
-    reached = [s[a & np.isfinite(s)] for s, a in zip(statistics, armed, strict=True)]
-    return max((float(r.max()) for r in reached if r.size), default=0.0)
+    return float(reached.max())
 
 
 @dataclass(frozen=True)
@@ -223,6 +234,7 @@ class ChangeDetector:
         self.fps = float(fps)
         self.period_s = protocol.rub_period_s
         self.tolerance_s = MATCH_TOLERANCE / self.fps
+        self.span_s = PATH_SPAN / self.fps
         starts = protocol.phase_starts
         self.armed_from_s = starts["rub"] + protocol.rub_period_s + TRANSIENT_S + SPREAD_FRAMES / self.fps
         self.armed_until_s = starts["release"]  # the release is no rub: it changes everything
@@ -235,6 +247,7 @@ class ChangeDetector:
         self.time_s: float | None = None  # the latest frame's time since the trial's first frame
         self._seen: deque[_Seen] = deque()
         self._residuals: deque[np.ndarray] = deque(maxlen=SPREAD_FRAMES)
+        self._distances: deque[tuple[float, float]] = deque()  # (time, frame distance) over LEVEL_WINDOW_S
         self._stall_ends: list[float] = []
         self.change: Change | None = None
         self.statistic = self.frame_statistic = self.frame_distance = math.nan
@@ -263,7 +276,9 @@ class ChangeDetector:
         grey = None if images is None else {s: small_grey(im) for s, im in images.items()}
         self._judge(self._frames + max(1, steps) - 1, t, values, grey)
         self._seen.append(_Seen(t, values, grey))
-        while self._seen and self._seen[0].time_s < t - self.period_s - 2 * self.tolerance_s:
+        while self._seen and self._seen[0].time_s < t - self.period_s - 2 * max(
+            self.span_s, self.tolerance_s
+        ):
             self._seen.popleft()
         self.time_s, self._frames = t, self._frames + max(1, steps)
         return self.change
@@ -276,11 +291,12 @@ class ChangeDetector:
     ) -> None:
         self.statistic = self.frame_statistic = self.frame_distance = math.nan
         before = t - self.period_s
-        references = [s for s in self._seen if abs(s.time_s - before) <= self.tolerance_s]
         trusted = not (self._stalled_near(t) or self._stalled_near(before))
         self.armed = trusted and self.armed_from_s <= t < self.armed_until_s
         if values is not None:
-            earlier = [s for s in references if s.values is not None]
+            earlier = [
+                s for s in self._seen if s.values is not None and abs(s.time_s - before) <= self.tolerance_s
+            ]
             if earlier:
                 nearest = min(earlier, key=lambda s: abs(s.time_s - before))
                 residual = values - nearest.values
@@ -290,14 +306,30 @@ class ChangeDetector:
                         self._latch(frame, t, self.statistic, self.calibration.joint_threshold, "joints")
                 self._residuals.append(residual)
         if grey is not None:
-            earlier = [s.grey for s in references if s.grey is not None and set(s.grey) == set(grey)]
-            if earlier:
+            path = [
+                s.grey
+                for s in self._seen
+                if s.grey is not None
+                and set(s.grey) == set(grey)
+                and abs(s.time_s - before) <= self.span_s + SAME_TIME_S
+            ]
+            if len(path) >= 2:  # one frame alone may be a step off the phase: no judgement
                 self.frame_distance = max(
-                    min(float(np.abs(grey[sensor] - g[sensor]).mean()) for g in earlier) for sensor in grey
+                    path_distance(grey[sensor], [g[sensor] for g in path]) for sensor in grey
                 )
-                cal = self.calibration
-                self.frame_statistic = (self.frame_distance - cal.frame_centre) / cal.frame_spread
-                self._latch(frame, t, self.frame_statistic, cal.frame_threshold, "tactile images")
+                while self._distances and self._distances[0][0] < t - LEVEL_WINDOW_S - SAME_TIME_S:
+                    self._distances.popleft()
+                if len(self._distances) >= LEVEL_FRAMES:
+                    level = float(np.median([d for _, d in self._distances]))
+                    self.frame_statistic = self.frame_distance / max(level, DISTANCE_FLOOR)
+                    self._latch(
+                        frame,
+                        t,
+                        self.frame_statistic,
+                        self.calibration.frame_ratio_threshold,
+                        "tactile images",
+                    )
+                self._distances.append((t, self.frame_distance))
 
     def _latch(self, frame: int, t: float, statistic: float, threshold: float, by: str) -> None:
         if self.armed and self.change is None and statistic > threshold:
@@ -346,7 +378,7 @@ def watch_frames_and_joints(
     protocol: TrialProtocol = PAPER,
 ) -> dict[str, np.ndarray]:
     """One recorded trial through both of the detector's inputs apart: the frames-only detector's
-    ``time_s``, ``frame_distance`` and ``armed``, and the joints-only one's (``values``: the
+    ``time_s``, ``frame_distance``, ``frame_statistic`` and ``armed``, and the joints-only one's (``values``: the
     ``SQUEEZE_CHANNELS``) ``joint_statistic`` and ``joint_armed``; what a calibration of either reads."""
     frames = watch_trial(ChangeDetector([], fps=fps, protocol=protocol), images, None, times_s)
     joints = watch_trial(
@@ -355,6 +387,7 @@ def watch_frames_and_joints(
     return {
         "time_s": frames["time_s"],
         "frame_distance": frames["frame_distance"],
+        "frame_statistic": frames["frame_statistic"],
         "armed": frames["armed"],
         "joint_statistic": joints["statistic"],
         "joint_armed": joints["armed"],

@@ -82,6 +82,7 @@ class SimSession:
         # A sheet pulled out this far into every trial, and whether it has been in this one.
         self.remove_layer_at_s, self.removed = remove_layer_at_s, False
         self.world = World(material, layers, seed, width=width, height=height, physics_hz=physics_hz)
+        self._prepare_removal()
         self.bus = VirtualDynamixelBus(self.world.motors, before_access=self.sync, lock=self.lock)
         # Physics runs here, not in the bus thread, so that a packet is answered within the driver's timeout
         # (about 34 ms at 1 Mbps) however much simulated time has to be caught up.
@@ -188,11 +189,22 @@ class SimSession:
             )
             self._world_t0 = self.now()
             self.removed = False
+            self._prepare_removal()
             for device, before, after in zip(self.bus.devices, old.motors, self.world.motors, strict=True):
                 for name in _COPIED_SETTINGS:
                     setattr(after, name, getattr(before, name))
                 after.goal_position = int(after.present_position)
                 device.motor = after
+
+    def schedule_removal(self, at_s: float) -> None:
+        """Pull one sheet out of the stack once the world's clock reaches ``at_s``."""
+        with self.lock:
+            self.remove_layer_at_s, self.removed = at_s, False
+            self._prepare_removal()
+
+    def _prepare_removal(self) -> None:
+        if self.remove_layer_at_s is not None and self.world.layers > 0:
+            self.world.prepare_removal()
 
     def plug_only(self, motor_index: int | None) -> None:
         """Cable only motor ``motor_index`` (bus order) to the board, as `lerobot-setup-motors` asks a person

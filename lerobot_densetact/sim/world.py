@@ -28,6 +28,7 @@ faster than numpy on tiny arrays.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -146,7 +147,8 @@ class World:
         e_r = GEL.youngs_pa * self.params.gel_modulus_scale[1]
         self._gel_e = (e_l, e_r)
         self._gel_g = tuple(e / (2.0 * (1.0 + GEL.poisson)) for e in self._gel_e)
-        self._build_tables()
+        self._set_tables(self._tables(self.stack))
+        self._thinner: tuple[Stack, dict] | None = None  # prepare_removal's
         self._kin = self._kinematics()
         self._estimator_rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(0xF0,)))
         self._renderers: dict[str, SensorRenderer] = {}
@@ -192,15 +194,27 @@ class World:
         if n > 0:
             self._run(n)
 
-    def remove_layer(self) -> None:
-        """Pull one sheet out of the stack now; the remaining chain re-forms unloaded in shear."""
+    def prepare_removal(self) -> None:
+        """Tabulate the stack one sheet thinner ahead of :meth:`remove_layer`, which then takes no time. A
+        wall-clock session calls this before the trial: tabulating takes about 20 ms under the session's
+        lock, which would hold up the cameras' frames at the very instant the detector must judge them, as
+        a sheet pulled out of a real gripper does not."""
         if self.stack.layers == 0:
             raise ValueError("there is no layer left to remove (layers is 0)")
-        self.stack.layers -= 1
-        self.stack.rebuild()
+        thinner = copy.deepcopy(self.stack)
+        thinner.layers -= 1
+        thinner.rebuild()
+        self._thinner = (thinner, self._tables(thinner))
+
+    def remove_layer(self) -> None:
+        """Pull one sheet out of the stack now; the remaining chain re-forms unloaded in shear."""
+        if self._thinner is None:
+            self.prepare_removal()
+        self.stack, tables = self._thinner
+        self._thinner = None
         self._elastic_m = 0.0
         self._shear_n = 0.0
-        self._build_tables()
+        self._set_tables(tables)
 
     def wrench(self, side: str) -> np.ndarray:
         """True wrench (6,) [fx, fy, fz, tx, ty, tz] the fingertip applies to the stack, in its sensor frame.
@@ -278,8 +292,8 @@ class World:
             return 1
         raise ValueError(f"side must be one of {list(SIDES)}, got {side!r}")
 
-    def _build_tables(self) -> None:
-        """Tabulate, over the total overlap, the normal force and the chain's compliances."""
+    def _tables(self, stack: Stack) -> dict:
+        """Tabulate, over the total overlap, the normal force and the chain's compliances for ``stack``."""
         e_l, e_r = self._gel_e
         g_l, g_r = self._gel_g
         c, r_eff = hertz_constant(e_l, e_r, GEL.poisson, GEL.radius_m, GEL.radius_m)
@@ -288,11 +302,10 @@ class World:
         a = np.sqrt(r_eff * dg)
         with np.errstate(divide="ignore", invalid="ignore"):
             p = np.where(a > 0, n_grid / (np.pi * np.maximum(a, 1e-9) ** 2), 0.0)
-        comp = np.array([self.stack.compression(float(v)) for v in p])
+        comp = np.array([stack.compression(float(v)) for v in p])
         total = dg + comp
-        self._d_max = float(total[-1])
-        self._d_step = self._d_max / 3999.0
-        d_grid = np.linspace(0.0, self._d_max, 4000)
+        d_max = float(total[-1])
+        d_grid = np.linspace(0.0, d_max, 4000)
         n_d = np.interp(d_grid, total, n_grid)
         dg_d = np.interp(d_grid, total, dg)
         a_d = np.sqrt(r_eff * dg_d)
@@ -300,15 +313,22 @@ class World:
         cd_l = np.array([GEL.dome_shear_compliance(g_l, v) for v in a_d])
         cl_r = np.array([GEL.local_shear_compliance(g_r, v) for v in a_d])
         cd_r = np.array([GEL.dome_shear_compliance(g_r, v) for v in a_d])
-        c_layers = np.array([self.stack.shear_compliance(float(np.pi * v * v)) for v in a_d])
+        c_layers = np.array([stack.shear_compliance(float(np.pi * v * v)) for v in a_d])
         c_tot = cl_l + cd_l + cl_r + cd_r + c_layers
-        self._table = np.stack([n_d, a_d, dg_d, c_tot, cl_l, cd_l, cl_r, cd_r], axis=1)
-        self._tab_n = n_d.tolist()
-        self._tab_crest = (cd_l + cd_r + c_layers).tolist()  # the compliances that stay linear
-        self._tab_cm = (cl_l + cl_r).tolist()  # the gels' local (Mindlin) compliance at zero shear
-        # the layers' uncompressed thickness sets where contact begins
-        self._h0 = self.stack.thickness_m
-        self._bending = self.stack.bending_stiffness_nm_per_rad
+        return {
+            "_d_max": d_max,
+            "_d_step": d_max / 3999.0,
+            "_table": np.stack([n_d, a_d, dg_d, c_tot, cl_l, cd_l, cl_r, cd_r], axis=1),
+            "_tab_n": n_d.tolist(),
+            "_tab_crest": (cd_l + cd_r + c_layers).tolist(),  # the compliances that stay linear
+            "_tab_cm": (cl_l + cl_r).tolist(),  # the gels' local (Mindlin) compliance at zero shear
+            "_h0": stack.thickness_m,  # the layers' uncompressed thickness sets where contact begins
+            "_bending": stack.bending_stiffness_nm_per_rad,
+        }
+
+    def _set_tables(self, tables: dict) -> None:
+        for name, value in tables.items():
+            setattr(self, name, value)
 
     def _lookup(self, overlap: float) -> tuple[float, ...]:
         if overlap <= 0.0:
