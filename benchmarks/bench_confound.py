@@ -79,7 +79,7 @@ def record(root: Path, order: str, seed: int, args) -> Path:
         "prepare",
         f"--dataset.repo_id=local/confound_{order}",
         f"--dataset.root={raw}",
-        "--method=farneback_quarter",
+        "--flow_method=farneback_quarter",
         "--overwrite=true",
         *([f"--num_workers={args.workers}"] if args.workers else []),
     )

@@ -353,7 +353,7 @@ def emit_datasets(
             ds.save_episode()
         ds.finalize()
         prepared = prepare(
-            PrepareConfig(DatasetRef(f"bench/recorded_{kind}", str(root)), method=method, overwrite=True)
+            PrepareConfig(DatasetRef(f"bench/recorded_{kind}", str(root)), flow_method=method, overwrite=True)
         )
         roots[kind] = str(prepared.root)
     return roots

@@ -62,7 +62,7 @@ def simulated_flow_dataset(
         "prepare",
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={raw}",
-        f"--method={method}",
+        f"--flow_method={method}",
         "--resume=true",
     )
     return f"{repo_id}_flow", prepared

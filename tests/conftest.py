@@ -103,7 +103,9 @@ def layer_recording(tmp_path_factory) -> Path:
     from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
 
     root = tmp_path_factory.mktemp("layers") / "layer_sim"
-    dataset = SimulateDatasetConfig(repo_id="local/layer_sim", root=root, video=False, image_writer_threads=0)
+    dataset = SimulateDatasetConfig(
+        repo_id="local/layer_sim", root=root, video=False, num_image_writer_threads_per_camera=0
+    )
     simulate(
         SimulateConfig(
             dataset=dataset,
@@ -128,7 +130,7 @@ def layer_detector(layer_recording) -> Path:
     prepared = prepare(
         PrepareConfig(
             DatasetRef("local/layer_sim", layer_recording),
-            method="farneback_quarter",
+            flow_method="farneback_quarter",
             num_workers=1,
             progress=False,
         )

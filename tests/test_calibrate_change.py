@@ -17,7 +17,7 @@ from lerobot_densetact.detector import LayerDetector
 from lerobot_densetact.detector.change import ChangeCalibration, ChangeDetector, small_grey
 from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
 
-TRIAL_FLAGS = [f"--trial.{k}={v}" for k, v in LAYER_TRIAL.items()]
+TRIAL_FLAGS = [f"--teleop.{k}={v}" for k, v in LAYER_TRIAL.items()]
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
@@ -32,7 +32,7 @@ def test_the_calibration_is_the_unchanged_frames_and_loads_into_the_detector(
     done = run(
         "--dataset.repo_id=local/layer_sim",
         f"--dataset.root={layer_recording}",
-        f"--output={out}",
+        f"--output_path={out}",
         *TRIAL_FLAGS,
     )
     assert done.returncode == 0, done.stderr[-3000:]
@@ -86,7 +86,7 @@ def test_bad_input_is_named(layer_recording, tmp_path):
     done = run(
         "--dataset.repo_id=local/layer_sim",
         f"--dataset.root={layer_recording}",
-        f"--output={tmp_path}/c.json",
+        f"--output_path={tmp_path}/c.json",
     )
     assert done.returncode == 2 and "shorter than a trial's rub plus one period" in done.stderr, done.stderr
     (tmp_path / "bad.json").write_text(json.dumps({"frame_centre": 1.0}))  # an older version's

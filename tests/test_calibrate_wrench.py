@@ -27,7 +27,7 @@ SIM_FLAGS = ["--sim.trials=4", "--sim.width=128", "--sim.height=96", "--backbone
 def fitted(tmp_path_factory):
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("wrench") / "wrench.safetensors"
-    flags = [*SIM_FLAGS, "--epochs=8", "--lr=3e-3", f"--output={out}", "--progress=false"]
+    flags = [*SIM_FLAGS, "--epochs=8", "--lr=3e-3", f"--output_path={out}", "--progress=false"]
     assert main(flags) == 0
     return out
 
@@ -83,7 +83,7 @@ def test_the_checkpoint_is_what_the_camera_loads(fitted, monkeypatch):
 
 def test_convert_writes_a_checkpoint_that_loads_the_same(fitted, tmp_path, capsys):
     out = tmp_path / "converted.pt"
-    assert main([f"--convert={fitted}", f"--output={out}"]) == 0
+    assert main([f"--convert={fitted}", f"--output_path={out}"]) == 0
     assert "Converted" in capsys.readouterr().out
     torch.load(out, weights_only=True)
     frame = np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8)
@@ -118,7 +118,7 @@ def test_a_recorded_dataset_pairs_with_a_reference_log_by_timestamp(tmp_path):
         input_size=32,
         epochs=1,
         fov=[512.0, 384.0, 300.0],
-        output=str(tmp_path / "w.pt"),
+        output_path=str(tmp_path / "w.pt"),
         progress=False,
     )
     crops, wrenches, episodes, where = dataset_pairs(cfg, Cropper(WrenchEstimatorConfig(input_size=32)))
@@ -140,8 +140,8 @@ def test_a_recorded_dataset_pairs_with_a_reference_log_by_timestamp(tmp_path):
         (["--dataset.repo_id=x/y", "--dataset.root={tmp}/nothing"], "needs --reference_log"),
         (["--sim.trials=1"], "at least 2"),
         (["--fov=[512,384]"], "--fov must be [cx, cy, radius]"),
-        (["--output={tmp}/exists.pt"], "exists: pass --overwrite=true"),
-        (["--convert={tmp}/exists.pt", "--output={tmp}/new.pt"], "is corrupt"),
+        (["--output_path={tmp}/exists.pt"], "exists: pass --overwrite=true"),
+        (["--convert={tmp}/exists.pt", "--output_path={tmp}/new.pt"], "is corrupt"),
     ],
 )
 def test_bad_input_is_one_line_naming_the_fix(flags, message, tmp_path, capsys, monkeypatch):

@@ -79,7 +79,7 @@ def test_simulate_records_the_interleaved_order_with_its_drift(tmp_path):
         root = tmp_path / name
         cfg = SimulateConfig(
             dataset=SimulateDatasetConfig(
-                repo_id="local/mix", root=root, video=False, image_writer_threads=0
+                repo_id="local/mix", root=root, video=False, num_image_writer_threads_per_camera=0
             ),
             layers=[0, 3],
             episodes_per_class=2,

@@ -25,8 +25,8 @@ def previous_demo(tmp_path):
         ("--material=wood", "Unknown --material='wood'"),
         ("--flow_method=magic", "Unknown --flow_method='magic'"),
         ("--episodes_per_class=1", "no validation or test trial"),
-        ("--steps=0", "--steps must be at least 1"),
-        ("--inputs=[flow_left,magic]", "Unknown or empty --inputs ['magic']"),
+        ("--train.steps=0", "--train.steps must be at least 1"),
+        ("--policy.inputs=[flow_left,magic]", "Unknown or empty --policy.inputs ['magic']"),
     ],
 )
 def test_bad_arguments_are_refused_before_the_previous_demo_is_touched(previous_demo, capsys, flag, reason):

@@ -30,7 +30,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.dataset_metadata import CODEBASE_VERSION
 
 from lerobot_densetact.cli.options import DatasetRef
-from lerobot_densetact.cli.prepare import PrepareConfig, prepare
+from lerobot_densetact.cli.prepare import PrepareConfig, PreparedDatasetRef, prepare
 from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
 from lerobot_densetact.constants import FLOW_FEATURES
 from lerobot_densetact.data.card import DATASET_TAGS, push_dataset
@@ -223,7 +223,12 @@ def simulated(hub, tmp_path_factory) -> Path:
     """Two short simulated trials a class of 0 and 1 layers, pushed by ``--dataset.push_to_hub=true``."""
     root = tmp_path_factory.mktemp("sim") / "cloth_sim"
     dataset = SimulateDatasetConfig(
-        repo_id=SIM_REPO, root=root, video=False, image_writer_threads=0, push_to_hub=True, tags=["mine"]
+        repo_id=SIM_REPO,
+        root=root,
+        video=False,
+        num_image_writer_threads_per_camera=0,
+        push_to_hub=True,
+        tags=["mine"],
     )
     cfg = SimulateConfig(
         dataset=dataset,
@@ -255,7 +260,12 @@ def test_a_push_to_a_local_name_is_refused_before_any_work(tmp_path):
         SimulateConfig(dataset=SimulateDatasetConfig(repo_id="local/cloth", push_to_hub=True))
     recorded = make_recorded_dataset(tmp_path / "recorded", frames=5, video=False)
     with pytest.raises(DenseTactError, match=r"--output.repo_id='local/recorded_flow' is a local name"):
-        prepare(PrepareConfig(dataset=DatasetRef(repo_id="local/recorded", root=recorded), push_to_hub=True))
+        prepare(
+            PrepareConfig(
+                dataset=DatasetRef(repo_id="local/recorded", root=recorded),
+                output=PreparedDatasetRef(push_to_hub=True),
+            )
+        )
     assert not any(p.name.endswith("_flow") for p in tmp_path.iterdir())  # refused before any flow
 
 
@@ -309,12 +319,10 @@ def test_prepare_pushes_and_the_dataset_loads_back_by_repo_id_with_the_same_wind
     prepare(
         PrepareConfig(
             DatasetRef(SIM_REPO, str(simulated)),
-            output=DatasetRef(FLOW_REPO, str(out)),
-            method="farneback_quarter",
+            output=PreparedDatasetRef(FLOW_REPO, str(out), push_to_hub=True, private=True),
+            flow_method="farneback_quarter",
             num_workers=1,
             progress=False,
-            push_to_hub=True,
-            private=True,
         )
     )
     repo = hub.repo(FLOW_REPO)
@@ -393,19 +401,17 @@ def test_densetact_evaluate_pushes_the_evaluated_checkpoint(hub, small_checkpoin
     from lerobot_densetact.cli.evaluate import EvaluateConfig, PolicyRef, evaluate
     from lerobot_densetact.errors import DenseTactError
 
-    with pytest.raises(DenseTactError, match="needs --repo_id"):
-        EvaluateConfig(push_to_hub=True)
+    with pytest.raises(DenseTactError, match="needs --policy.repo_id"):
+        EvaluateConfig(policy=PolicyRef(push_to_hub=True))
     with pytest.raises(DenseTactError, match="--update_checkpoint=false"):
-        EvaluateConfig(push_to_hub=True, repo_id=MODEL_REPO, update_checkpoint=False)
+        EvaluateConfig(policy=PolicyRef(push_to_hub=True, repo_id=MODEL_REPO), update_checkpoint=False)
     checkpoint = shutil.copytree(small_checkpoint, tmp_path / "pretrained_model")
     results = evaluate(
         EvaluateConfig(
-            policy=PolicyRef(path=str(checkpoint)),
+            policy=PolicyRef(path=str(checkpoint), push_to_hub=True, repo_id=MODEL_REPO),
             dataset=DatasetRef(repo_id="local/small", root=small_dataset),
             output_dir=str(tmp_path / "evaluated"),
             tsne=False,
-            push_to_hub=True,
-            repo_id=MODEL_REPO,
         )
     )
     assert {"README.md", "test_results.json", "model.safetensors"} <= hub.files(MODEL_REPO, "model")

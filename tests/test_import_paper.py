@@ -144,7 +144,7 @@ def test_a_broken_file_is_named(tmp_path, capsys, damage):
         ("--material=silk", "--material"),
         ("--classes=[1,4]", "--classes"),
         ("--split_fractions=[0.5,0.5,0.5]", "--split_fractions"),
-        ("--push_to_hub=true", "--dataset.repo_id"),  # a local/... name cannot be pushed
+        ("--dataset.push_to_hub=true", "--dataset.repo_id='local/paper_cloth' is a local name"),
     ],
 )
 def test_bad_flags_are_usage_errors(tmp_path, capsys, flag, named):

@@ -7,7 +7,7 @@ import pytest
 from fixtures.recorded import IMAGE_KEYS, make_recorded_dataset, sensor_frames
 
 from lerobot_densetact.cli.options import DatasetRef
-from lerobot_densetact.cli.prepare import PrepareConfig, prepare
+from lerobot_densetact.cli.prepare import PrepareConfig, PreparedDatasetRef, prepare
 from lerobot_densetact.constants import (
     FLOW_FEATURES,
     FLOW_SHAPE,
@@ -31,7 +31,7 @@ def prepared(tmp_path_factory):
     base = tmp_path_factory.mktemp("prepare")
     recorded = make_recorded_dataset(base / "rec", labels=LABELS, frames=FRAMES)
     result = prepare(
-        PrepareConfig(DatasetRef("local/rec", recorded), method=METHOD, num_workers=2, progress=False)
+        PrepareConfig(DatasetRef("local/rec", recorded), flow_method=METHOD, num_workers=2, progress=False)
     )
     return recorded, result
 
@@ -111,7 +111,9 @@ def test_flow_is_rescaled_to_the_nominal_interval_with_the_recorded_frame_interv
     )
     results = {
         name: prepare(
-            PrepareConfig(DatasetRef(f"local/{name}", root), method=METHOD, num_workers=1, progress=False)
+            PrepareConfig(
+                DatasetRef(f"local/{name}", root), flow_method=METHOD, num_workers=1, progress=False
+            )
         )
         for name, root in (("plain", plain), ("stamped", stamped))
     }
@@ -164,7 +166,9 @@ def test_existing_output_is_refused_then_overwritten(prepared, tmp_path):
     recorded, result = prepared
     with pytest.raises(DenseTactError, match="--overwrite=true"):
         prepare(
-            PrepareConfig(DatasetRef("local/rec", recorded), method=METHOD, num_workers=1, progress=False)
+            PrepareConfig(
+                DatasetRef("local/rec", recorded), flow_method=METHOD, num_workers=1, progress=False
+            )
         )
     out = tmp_path / "again"
     out.mkdir()
@@ -173,8 +177,8 @@ def test_existing_output_is_refused_then_overwritten(prepared, tmp_path):
         prepare(
             PrepareConfig(
                 DatasetRef("local/rec", recorded),
-                DatasetRef(root=out),
-                method=METHOD,
+                PreparedDatasetRef(root=out),
+                flow_method=METHOD,
                 overwrite=True,
                 num_workers=1,
             )
@@ -186,7 +190,7 @@ def test_missing_root_and_unknown_method(tmp_path):
     with pytest.raises(DenseTactError, match="does not exist.*--dataset.root"):
         prepare(PrepareConfig(DatasetRef("local/nothing", tmp_path / "nothing")))
     with pytest.raises(DenseTactError, match="farneback_half"):
-        prepare(PrepareConfig(DatasetRef("local/nothing", tmp_path / "nothing"), method="optical_magic"))
+        prepare(PrepareConfig(DatasetRef("local/nothing", tmp_path / "nothing"), flow_method="optical_magic"))
 
 
 def test_ctrl_c_during_the_flow_leaves_no_half_dataset_and_no_traceback(
@@ -210,7 +214,7 @@ def test_ctrl_c_during_the_flow_leaves_no_half_dataset_and_no_traceback(
     monkeypatch.setattr(FlowComputer, "dense", interrupted)
     out = tmp_path / "out"
     argv = ["--dataset.repo_id=local/rec", f"--dataset.root={recorded}", f"--output.root={out}"]
-    assert main([*argv, f"--method={METHOD}", "--num_workers=1", "--progress=false"]) == 130
+    assert main([*argv, f"--flow_method={METHOD}", "--num_workers=1", "--progress=false"]) == 130
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.strip().splitlines()[-1] == "densetact prepare: interrupted"
     assert not out.exists()
@@ -250,7 +254,7 @@ def test_a_stopped_prepare_keeps_its_episodes_and_resume_finishes_it_as_one_run_
         f"--dataset.root={recorded}",
         "--output.repo_id=local/rec_flow",
         f"--output.root={out}",
-        f"--method={METHOD}",
+        f"--flow_method={METHOD}",
         "--num_workers=1",
         "--progress=false",
     ]
@@ -265,7 +269,7 @@ def test_a_stopped_prepare_keeps_its_episodes_and_resume_finishes_it_as_one_run_
     with pytest.raises(DenseTactError, match="unfinished `densetact prepare` \\(5 of 12 episodes"):
         LayerClassifierPolicy(LayerClassifierConfig(device="cpu"), dataset_meta=LeRobotDatasetMetadata("local/rec_flow", root=out))  # fmt: skip
     # A new run does not silently replace it, nor does a resume with another method.
-    for extra, message in [([], "--resume=true to finish it"), (["--resume=true", "--method=farneback_half"], "with method farneback_quarter, not")]:  # fmt: skip
+    for extra, message in [([], "--resume=true to finish it"), (["--resume=true", "--flow_method=farneback_half"], "with method farneback_quarter, not")]:  # fmt: skip
         with pytest.raises(SystemExit) as info:
             main([*argv, *extra])
         assert info.value.code == 2 and message in capsys.readouterr().err
@@ -307,7 +311,7 @@ def test_a_prepare_in_the_background_stopped_by_sigterm_keeps_its_episodes(prepa
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "lerobot_densetact.cli.main", "prepare", "--dataset.repo_id=local/rec",
            f"--dataset.root={recorded}", "--output.repo_id=local/rec_flow", f"--output.root={out}",
-           "--method=farneback", "--num_workers=1", "--progress=false"]  # fmt: skip
+           "--flow_method=farneback", "--num_workers=1", "--progress=false"]  # fmt: skip
     log = tmp_path / "stderr.log"
     with open(log, "w") as stderr:  # a file, not a pipe: nothing blocks on a full buffer
         proc = subprocess.Popen(
@@ -389,7 +393,7 @@ def test_bad_task_names_episode_and_format_and_image_datasets_work(tmp_path):
     assert not (tmp_path / "img_flow").exists()
     ok = make_recorded_dataset(tmp_path / "img2", labels=[("paper", 0), ("paper", 3)], frames=3, video=False)
     result = prepare(
-        PrepareConfig(DatasetRef("local/img2", ok), method=METHOD, num_workers=1, progress=False)
+        PrepareConfig(DatasetRef("local/img2", ok), flow_method=METHOD, num_workers=1, progress=False)
     )
     ds = _read(result.root, "local/img2_flow")
     assert ds.num_frames == 6 and ds[1][FLOW_FEATURES["tactile_right"]][0].mean() > 0.3
@@ -402,7 +406,7 @@ def test_cli_reports_errors_with_the_fix(tmp_path, capsys):
         main(["--dataset.repo_id=local/x", f"--dataset.root={tmp_path / 'x'}"])
     assert info.value.code == 2 and "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit) as info:
-        main(["--dataset.repo_id=local/x", "--method=nope"])
+        main(["--dataset.repo_id=local/x", "--flow_method=nope"])
     assert info.value.code == 2 and "farneback" in capsys.readouterr().err
 
 
@@ -485,7 +489,9 @@ def test_what_is_not_a_recording_is_named(prepared, tmp_path):
     _, result = prepared
     with pytest.raises(DenseTactError, match="already prepared.*train on it directly"):
         prepare(
-            PrepareConfig(DatasetRef("local/rec_flow", result.root), output=DatasetRef(root=tmp_path / "o"))
+            PrepareConfig(
+                DatasetRef("local/rec_flow", result.root), output=PreparedDatasetRef(root=tmp_path / "o")
+            )
         )
     empty = LeRobotDataset.create(
         "local/empty", fps=10, root=tmp_path / "empty", features=recorded_features()
@@ -500,7 +506,7 @@ def test_mixed_materials_and_classes_too_small_to_test_are_warned_about(tmp_path
     rec = make_recorded_dataset(tmp_path / "mixed", labels=labels, frames=3, video=False)
     with caplog.at_level("WARNING"):
         result = prepare(
-            PrepareConfig(DatasetRef("local/mixed", rec), method=METHOD, num_workers=1, progress=False)
+            PrepareConfig(DatasetRef("local/mixed", rec), flow_method=METHOD, num_workers=1, progress=False)
         )
     assert "mixes materials ['cloth', 'paper']" in caplog.text
     assert "0 layers: 1" in caplog.text and "1 layers: 3" not in caplog.text
@@ -537,7 +543,7 @@ def test_leading_nan_joints_of_a_recording_are_held_said_per_episode_and_never_r
     _set_values(rec, 3, [0, 1], joints, np.nan, key="action")
     with caplog.at_level("WARNING"):
         result = prepare(
-            PrepareConfig(DatasetRef("local/rec", rec), method=METHOD, num_workers=1, progress=False)
+            PrepareConfig(DatasetRef("local/rec", rec), flow_method=METHOD, num_workers=1, progress=False)
         )
     assert f"{rec}, episode 3: frames 0-1 had no finite joint positions" in caplog.text
     assert result.held == {3: 2}
@@ -577,7 +583,7 @@ def test_what_cannot_be_repaired_is_refused_naming_file_episode_and_frame(
                 "--dataset.repo_id=local/rec",
                 f"--dataset.root={rec}",
                 f"--output.root={out}",
-                f"--method={METHOD}",
+                f"--flow_method={METHOD}",
             ]
         )
     err = capsys.readouterr().err
@@ -609,7 +615,11 @@ def test_prepare_can_split_by_the_papers_rule(tmp_path):
     )  # fmt: skip
     result = prepare(
         PrepareConfig(
-            DatasetRef("local/rec", rec), method=METHOD, num_workers=1, progress=False, split_rule="paper"
+            DatasetRef("local/rec", rec),
+            flow_method=METHOD,
+            num_workers=1,
+            progress=False,
+            split_rule="paper",
         )
     )
     split = load_split(result.root)

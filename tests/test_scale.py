@@ -364,7 +364,7 @@ def merged_parts(tmp_path_factory) -> tuple[Path, dict[str, Path]]:
     for name, seed in PART_SEEDS.items():
         root = base / name
         dataset = SimulateDatasetConfig(
-            repo_id=f"local/{name}", root=root, video=False, image_writer_threads=0
+            repo_id=f"local/{name}", root=root, video=False, num_image_writer_threads_per_camera=0
         )
         simulate(
             SimulateConfig(
@@ -421,7 +421,10 @@ def test_merged_parts_load_prepare_and_keep_their_trials(merged_parts):
 
     result = prepare(
         PrepareConfig(
-            DatasetRef("local/merged", str(merged)), method="farneback_quarter", num_workers=1, progress=False
+            DatasetRef("local/merged", str(merged)),
+            flow_method="farneback_quarter",
+            num_workers=1,
+            progress=False,
         )
     )
     assert result.num_episodes == 4

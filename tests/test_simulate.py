@@ -16,7 +16,9 @@ SHORT = DenseTactRubConfig(idle_s=0.5, close_steps=40, rub_periods=1, release_s=
 
 def small(root, seed=0, layers=(0, 2)) -> SimulateConfig:
     return SimulateConfig(
-        dataset=SimulateDatasetConfig(repo_id="local/sim", root=root, video=False, image_writer_threads=0),
+        dataset=SimulateDatasetConfig(
+            repo_id="local/sim", root=root, video=False, num_image_writer_threads_per_camera=0
+        ),
         layers=list(layers),
         episodes_per_class=1,
         seed=seed,
@@ -85,7 +87,7 @@ def test_two_workers_record_the_same_trials_as_one(tmp_path):
         "--dataset.repo_id=local/sim",
         f"--dataset.root={tmp_path / 'two'}",
         "--dataset.video=false",
-        "--dataset.image_writer_threads=0",
+        "--dataset.num_image_writer_threads_per_camera=0",
         *(
             f"--teleop.{k}={v}"
             for k, v in (("idle_s", 0.5), ("close_steps", 40), ("rub_periods", 1), ("release_s", 0.5))
@@ -109,11 +111,11 @@ def test_two_workers_record_the_same_trials_as_one(tmp_path):
 
 def test_existing_root_is_not_overwritten_by_default(tmp_path):
     (tmp_path / "a").mkdir()
-    with pytest.raises(DenseTactError, match="--dataset.overwrite=true"):
+    with pytest.raises(DenseTactError, match="--overwrite=true"):
         simulate(small(tmp_path / "a"))
     (tmp_path / "a" / "notes.txt").write_text("mine")  # not a dataset: never deleted, even when asked
     cfg = small(tmp_path / "a")
-    cfg.dataset.overwrite = True
+    cfg.overwrite = True
     with pytest.raises(DenseTactError, match="not a LeRobot dataset; not deleting it"):
         simulate(cfg)
     assert (tmp_path / "a" / "notes.txt").read_text() == "mine"

@@ -46,7 +46,7 @@ def command(root: Path) -> list[str]:
         "--dataset.repo_id=local/sim",
         f"--dataset.root={root}",
         "--dataset.video=false",
-        "--dataset.image_writer_threads=0",
+        "--dataset.num_image_writer_threads_per_camera=0",
         *(
             f"--teleop.{k}={getattr(TRIAL, k)}"
             for k in ("idle_s", "close_steps", "rub_period_s", "rub_periods", "release_s")
@@ -138,7 +138,7 @@ def test_ctrl_c_merges_what_both_workers_finished_and_says_how_to_go_on(tmp_path
     assert f"keeps the {kept} finished trial(s)" in err and "--resume=true" in err
     assert len(read_manifest(root)["trials"]) == kept
     assert not root.with_name(".sim.parts").exists()
-    with pytest.raises(DenseTactError, match=r"--resume=true .*--dataset.overwrite=true"):
+    with pytest.raises(DenseTactError, match=r"--resume=true .*--overwrite=true"):
         simulate(config(root))  # a plain rerun would replace it: refused
 
 
@@ -182,7 +182,7 @@ def test_a_killed_run_takes_its_workers_along_and_resume_keeps_what_they_finishe
     finished = sorted(p.name for p in parts.glob("trial_*") if not p.name.endswith(".tmp"))
     assert finished
 
-    with pytest.raises(DenseTactError, match=r"finished trial.*--resume=true.*--dataset.overwrite=true"):
+    with pytest.raises(DenseTactError, match=r"finished trial.*--resume=true.*--overwrite=true"):
         simulate(config(root))
     assert sorted(p.name for p in parts.glob("trial_*") if not p.name.endswith(".tmp")) == finished
     simulate(config(root, resume=True))
@@ -193,10 +193,10 @@ def test_a_killed_run_takes_its_workers_along_and_resume_keeps_what_they_finishe
 def test_resume_refuses_what_it_cannot_continue(tmp_path):
     import json
 
-    from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, run_settings
+    from lerobot_densetact.cli.simulate import SimulateConfig, run_settings
 
     with pytest.raises(DenseTactError, match="give one of them"):
-        SimulateConfig(resume=True, dataset=SimulateDatasetConfig(overwrite=True))
+        SimulateConfig(resume=True, overwrite=True)
     root, parts = tmp_path / "sim", tmp_path / ".sim.parts"
     parts.mkdir()
     (parts / "run.json").write_text(json.dumps(run_settings(config(root))))

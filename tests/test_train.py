@@ -85,7 +85,9 @@ def simulated_cloth(tmp_path_factory):
     from lerobot_densetact.teleoperators.rubbing import DenseTactRubConfig
 
     raw = tmp_path_factory.mktemp("simulated") / "cloth"
-    dataset = SimulateDatasetConfig(repo_id="local/sim_cloth", root=raw, video=False, image_writer_threads=0)
+    dataset = SimulateDatasetConfig(
+        repo_id="local/sim_cloth", root=raw, video=False, num_image_writer_threads_per_camera=0
+    )
     short = DenseTactRubConfig(idle_s=0.5, close_steps=40, rub_periods=1, release_s=0.5)
     simulate(
         SimulateConfig(dataset=dataset, episodes_per_class=8, seed=11, width=128, height=96, teleop=short)
@@ -94,7 +96,7 @@ def simulated_cloth(tmp_path_factory):
     return prepare(
         PrepareConfig(
             DatasetRef("local/sim_cloth", raw),
-            method="farneback_quarter",
+            flow_method="farneback_quarter",
             split_fractions=fractions,
             progress=False,
         )

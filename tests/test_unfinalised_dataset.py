@@ -11,7 +11,7 @@ from fixtures.recorded import make_recorded_dataset
 from lerobot_densetact.cli.add_layers import AddLayersConfig, add_layers
 from lerobot_densetact.cli.evaluate import EvaluateConfig, PolicyRef, evaluate
 from lerobot_densetact.cli.options import DatasetRef
-from lerobot_densetact.cli.prepare import PrepareConfig, prepare
+from lerobot_densetact.cli.prepare import PrepareConfig, PreparedDatasetRef, prepare
 from lerobot_densetact.data.checks import require_finalised
 from lerobot_densetact.errors import DenseTactError
 
@@ -54,7 +54,7 @@ def test_each_command_names_a_killed_recording(recorded, tmp_path, monkeypatch, 
     ref = DatasetRef("local/recorded", str(root))
     match = f"{NOT_FINALISED}: {what}.*counts 2 saved episode.*new --dataset.root"
     with pytest.raises(DenseTactError, match=match):
-        prepare(PrepareConfig(ref, output=DatasetRef(root=str(tmp_path / "out"))))
+        prepare(PrepareConfig(ref, output=PreparedDatasetRef(root=str(tmp_path / "out"))))
     with pytest.raises(DenseTactError, match=match):
         add_layers(AddLayersConfig(dataset=ref, detector_path=str(tmp_path / "no_detector")))
     with pytest.raises(DenseTactError, match=match):

@@ -32,11 +32,21 @@ from lerobot_densetact.errors import DenseTactError
 
 
 @dataclass
+class LayersDatasetRef(DatasetRef):
+    """The copy written, with the layer probabilities."""
+
+    # Its identifier. Default: `<dataset.repo_id>_layers`.
+    repo_id: str = ""
+    # Its folder. Default: the recorded dataset's folder with `_layers` appended.
+    root: str | None = None
+
+
+@dataclass
 class AddLayersConfig:
     # The recorded dataset (lerobot-record or densetact simulate: the tactile images and the state).
     dataset: DatasetRef = field(default_factory=DatasetRef)
-    # Where to write the copy. Default: repo_id `<dataset.repo_id>_layers`, root `<dataset.root>_layers`.
-    output: DatasetRef = field(default_factory=DatasetRef)
+    # The copy to write.
+    output: LayersDatasetRef = field(default_factory=LayersDatasetRef)
     # A layer_classifier checkpoint folder (.../checkpoints/last/pretrained_model).
     detector_path: str = ""
     # Keep only the joints' `<joint>.pos` in observation.state. lerobot-rollout gives a policy nothing else of

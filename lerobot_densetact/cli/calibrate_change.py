@@ -1,7 +1,7 @@
 """`densetact calibrate-change`: the change detector's thresholds from your own unchanged trials.
 
     densetact calibrate-change --dataset.repo_id=me/cloth_layers --dataset.root=data/cloth_layers \\
-        --output=outputs/change/cloth.json
+        --output_path=outputs/change/cloth.json
 
 The change detector (``detector/change.py``) scores each tactile frame's distance from the path the frames
 traced one rub period earlier, as a ratio to its own recent level, against what unchanged trials give. Its built-in calibrations are the simulated sensor's;
@@ -39,11 +39,12 @@ FEW_TRIALS = 20
 class CalibrateChangeConfig:
     # A recording of unchanged trials (lerobot-record with the densetact_rub teleoperator, or densetact simulate).
     dataset: DatasetRef = field(default_factory=DatasetRef)
-    # The trial the episodes ran (the densetact_rub teleoperator's fields, e.g. `--trial.rub_period_s=2`):
-    # it places the rub, and so the part of each episode the detector watches.
-    trial: DenseTactRubConfig = field(default_factory=DenseTactRubConfig)
+    # The trial the episodes ran: the densetact_rub teleoperator's settings, as lerobot-record took them
+    # (e.g. `--teleop.rub_period_s=2`). It places the rub, and so the part of each episode the detector
+    # watches.
+    teleop: DenseTactRubConfig = field(default_factory=DenseTactRubConfig)
     # Where to write the calibration (JSON).
-    output: str = "outputs/change/calibration.json"
+    output_path: str = "outputs/change/calibration.json"
     # Show a progress bar.
     progress: bool = True
 
@@ -110,7 +111,7 @@ def calibrate_change(cfg: CalibrateChangeConfig) -> CalibrateChangeResult:
     checks.require_episodes(meta)
     episodes = recorded_episodes(meta, root)
     traces = [
-        watch_frames_and_joints(images, values, times, fps, cfg.trial.protocol)
+        watch_frames_and_joints(images, values, times, fps, cfg.teleop.protocol)
         for images, values, times, fps in tqdm(
             episodes,
             total=meta.total_episodes,
@@ -134,7 +135,7 @@ def calibrate_change(cfg: CalibrateChangeConfig) -> CalibrateChangeResult:
     calibration = ChangeCalibration(
         joint_threshold=joint_threshold, frame_ratio_threshold=frame_ratio_threshold
     )
-    path = calibration.save(cfg.output)
+    path = calibration.save(cfg.output_path)
     armed_frames = int(sum(int(t["armed"].sum()) for t in traces))
     return CalibrateChangeResult(path, calibration, len(traces), armed_frames, time.perf_counter() - start)
 

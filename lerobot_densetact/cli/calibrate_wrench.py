@@ -1,16 +1,16 @@
 """`densetact calibrate-wrench`: fit the calibrated sensor's image-to-wrench estimator.
 
-    densetact calibrate-wrench --backbone=resnet18 --output=outputs/wrench/resnet18.safetensors
+    densetact calibrate-wrench --backbone=resnet18 --output_path=outputs/wrench/resnet18.safetensors
     densetact calibrate-wrench --source=dataset --dataset.repo_id=me/ft_cal --dataset.root=data/ft_cal \\
         --reference_log=data/ft_cal_nano17.csv --backbone=mobilenet_v3_small --epochs=20
-    densetact calibrate-wrench --convert=force_sensor_1.pth --output=wrench.safetensors
+    densetact calibrate-wrench --convert=force_sensor_1.pth --output_path=wrench.safetensors
 
 Pairs tactile frames with reference wrenches, from the simulator (``--source=sim``: simulated trials, each
 frame with the simulator's true wrench) or from a recorded LeRobotDataset and a reference force/torque
 sensor's log paired by timestamp (``--source=dataset``; the log's format is in docs/wrench.md). Whole
 episodes are held out; the command reports the held-out RMSE per axis (and as a fraction of the axis'
 range) and saves a checkpoint that ``--robot.tactile_left.wrench_checkpoint`` loads, with the report beside
-it (``<output>.json``). ``--convert`` turns the lab's ``force_sensor_N.pth`` into such a checkpoint.
+it (``<output_path>.json``). ``--convert`` turns the lab's ``force_sensor_N.pth`` into such a checkpoint.
 
 The backbones start from random weights (no pretrained weights are downloaded). Their cost and accuracy
 are in benchmarks/results/wrench.md.
@@ -42,8 +42,9 @@ class SimPairs:
     trials: int = 8
     # cloth or paper (see lerobot_densetact.sim.materials).
     material: str = "cloth"
-    # Rendered frame size (the crop is resized to the network's input).
+    # Rendered frame width (px; the crop is resized to the network's input).
     width: int = 512
+    # Rendered frame height (px).
     height: int = 384
     # Seed of the first trial; trial i uses seed + i.
     seed: int = 0
@@ -55,8 +56,9 @@ class CalibrateWrenchConfig:
     source: str | None = None
     # The simulated trials (--source=sim).
     sim: SimPairs = field(default_factory=SimPairs)
-    # A recorded LeRobotDataset (--source=dataset) and the reference F/T sensor's log (CSV or NPZ).
+    # A recorded LeRobotDataset (--source=dataset).
     dataset: DatasetRef = field(default_factory=DatasetRef)
+    # The reference F/T sensor's log (CSV or NPZ) for --source=dataset; its format is in docs/wrench.md.
     reference_log: str | None = None
     # Added to each frame's timestamp before reading the log (a constant clock offset or sensor latency, s).
     log_offset_s: float = 0.0
@@ -64,25 +66,31 @@ class CalibrateWrenchConfig:
     max_gap_s: float = 0.05
     # The sensor whose frames are calibrated: tactile_left (the paper's calibrated one) or tactile_right.
     sensor: str = TACTILE_LEFT
-    # densenet161 (the paper's), resnet18, mobilenet_v3_large, mobilenet_v3_small, tiny_cnn.
+    # The network's backbone: densenet161 (the paper's), resnet18, mobilenet_v3_large, mobilenet_v3_small,
+    # tiny_cnn.
     backbone: str = "resnet18"
     # Side of the network's input (px); default: the backbone's (640 for densenet161, 224, 96 for tiny_cnn).
     input_size: int | None = None
     # The sensor's field of view [cx, cy, radius] in px of a 1024x768 frame; default: the centred circle of
     # radius 314 px. It is saved in the checkpoint: the estimator crops every frame the same way.
     fov: list[float] | None = None
-    # Training: epochs, batch size, Adam's learning rate, the fraction of episodes held out, the seed.
+    # Training epochs.
     epochs: int = 10
+    # Frames a training batch holds.
     batch_size: int = 32
+    # Adam's learning rate.
     lr: float = 1e-3
+    # The fraction of episodes held out to measure the error.
     val_fraction: float = 0.25
+    # Seed of the held-out episodes' choice, the network's initial weights and the batches' order.
     seed: int = 0
     # The calibrated ranges the outputs map onto: data (the training references' span, widened a tenth each side) or paper.
     ranges: str = "data"
     # The checkpoint to write (.safetensors, or .pt for torch.save; both load with weights_only).
-    output: str = "outputs/wrench/wrench.safetensors"
+    output_path: str = "outputs/wrench/wrench.safetensors"
+    # Replace an existing checkpoint at --output_path.
     overwrite: bool = False
-    # Convert this checkpoint (e.g. the lab's force_sensor_N.pth) to --output instead of training.
+    # Convert this checkpoint (e.g. the lab's force_sensor_N.pth) to --output_path instead of training.
     convert: str | None = None
     # With --convert: unpickle a file that holds Python objects (runs code from it; only a file you trust).
     trust_pickle: bool = False
@@ -111,9 +119,11 @@ def calibrate_wrench(cfg: CalibrateWrenchConfig) -> CalibrateWrenchResult:
         get_backbone,
     )
 
-    output = Path(cfg.output).expanduser()
+    output = Path(cfg.output_path).expanduser()
     if output.exists() and not cfg.overwrite:
-        raise DenseTactError(f"{output} exists: pass --overwrite=true to replace it, or another --output.")
+        raise DenseTactError(
+            f"{output} exists: pass --overwrite=true to replace it, or another --output_path."
+        )
     if cfg.num_threads is not None:
         torch.set_num_threads(int(cfg.num_threads))
     if cfg.convert is not None:

@@ -30,41 +30,84 @@ MARKER = ".densetact_demo"
 
 
 @dataclass
+class DemoDatasetConfig:
+    """The simulated recording's settings, as ``densetact simulate`` takes them (``--dataset.video``)."""
+
+    # Encode the tactile frames as AV1 video; false (the demo's default): raw frames, lossless and, on 2
+    # cores, a minute faster to write and read back. (The video path is what `lerobot-record` takes; tests
+    # and benchmarks/bench_flow.py cover it.)
+    video: bool = False
+
+
+@dataclass
+class DemoTrainConfig:
+    """``lerobot-train``'s own flags that the demo passes on: ``--train.steps`` is ``lerobot-train
+    --steps``. On 112 simulated cloth training trials the default recipe (AdamW 3e-4) passed 0.5
+    validation accuracy by step 40 and peaked at steps 80-140 of 8 (benchmarks/results/accuracy_cloth40s.md).
+    """
+
+    # Training steps (lerobot-train --steps); the checkpoint is saved after the last.
+    steps: int = 100
+    # Windows a training batch holds (lerobot-train --batch_size).
+    batch_size: int = 8
+    # Data loader processes (lerobot-train --num_workers).
+    num_workers: int = 1
+
+
+@dataclass
+class DemoPolicyConfig:
+    """The classifier's settings, passed to ``lerobot-train`` as the same ``--policy.*`` flags."""
+
+    # Frames a window holds: with --policy.frame_stride=8, 25 frames span the paper's 200 frames (20 s) at
+    # an eighth of its per-frame cost.
+    n_frames: int = 25
+    # Frames between two frames of a window.
+    frame_stride: int = 8
+    # The classifier's inputs. No wrench: lerobot-rollout gives a policy the cameras and the joints' .pos
+    # only, so a model that reads the wrench serves only your own loop (the README's way 1). Without it the
+    # model lost nothing measurable on 40 simulated cloth trials a class: 18 of 24 test trials against the
+    # default model's 17 of 24 on the same split, +0.04 [0.00, 0.12] (benchmarks/results/accuracy_table1.md,
+    # row no_wrench).
+    inputs: list[str] = field(default_factory=lambda: ["flow_left", "flow_right", "joints"])
+
+
+@dataclass
 class DemoConfig:
+    """Each step's settings under the names that step takes them: simulate's (``--material``,
+    ``--dataset.video``, ``--num_workers``, ...), prepare's ``--flow_method``, lerobot-train's
+    ``--policy.*``, and lerobot-train's own flags as ``--train.*``."""
+
+    # The demo's folder: its datasets, the training run, the evaluation and demo.json.
     output_dir: Path = Path("outputs/demo")
+    # Replace the previous demo in --output_dir (a folder the demo did not make is never deleted).
+    overwrite: bool = False
+    # The simulated material: cloth or paper.
     material: str = "cloth"
-    # 10 trials a class: the per-class 70/15/15 split holds 2 a class out for test (8 trials).
+    # Simulated trials a class: with 10, the per-class 70/15/15 split holds 2 a class out for test (8
+    # trials).
     episodes_per_class: int = 10
+    # Seed of the simulated session (densetact simulate --seed).
     seed: int = 0
-    # Tactile image size of the simulated sensors (flow is expressed at 1024x768 whatever this is); at
+    # Tactile image width (px) of the simulated sensors (flow is expressed at 1024x768 whatever this is); at
     # 128x96 a trial records in about half the time it takes at 256x192. The accuracy figures of
     # docs/classifier.md were measured on trials of this size.
     width: int = 128
+    # Tactile image height (px).
     height: int = 96
-    # The fastest flow method whose accuracy lies within the faithful method's interval on the same
-    # simulated trials (benchmarks/results/accuracy_flow.md): the real-time choice, 50x cheaper a frame pair.
+    # Processes simulating the trials and computing their flow (default: one per CPU core).
+    num_workers: int | None = None
+    # Optical-flow method (densetact prepare --flow_method). The default is the fastest whose accuracy lies
+    # within the faithful method's interval on the same simulated trials
+    # (benchmarks/results/accuracy_flow.md): the real-time choice.
     flow_method: str = "dis_ultrafast"
-    # Raw frames instead of AV1 video: lossless and, on 2 cores, a minute faster to write and read back.
-    # (The video path is what `lerobot-record` takes; tests and benchmarks/bench_flow.py cover it.)
-    video: bool = False
-    sim_workers: int = 2  # one simulated gripper per core
-    # lerobot-train: steps, batch size, and the classifier's window: 25 frames 8 apart, i.e. the paper's
-    # 200-frame (20 s) span at an eighth of its per-frame cost. On 112 simulated cloth training trials the
-    # default recipe (AdamW 3e-4) passed 0.5 validation accuracy by step 40 and peaked at steps 80-140 of 8
-    # (benchmarks/results/accuracy_cloth40s.md).
-    steps: int = 100
-    batch_size: int = 8
-    n_frames: int = 25
-    frame_stride: int = 8
-    # The classifier's inputs (--policy.inputs). No wrench: lerobot-rollout gives a policy the cameras and
-    # the joints' .pos only, so a model that reads the wrench serves only your own loop (the README's way 1).
-    # Without it the model lost nothing measurable on 40 simulated cloth trials a class: 18 of 24 test
-    # trials against the default model's 17 of 24 on the same split, +0.04 [0.00, 0.12]
-    # (benchmarks/results/accuracy_table1.md, row no_wrench).
-    inputs: list[str] = field(default_factory=lambda: ["flow_left", "flow_right", "joints"])
-    num_workers: int = 1
-    # Replace the previous demo in output_dir (a folder the demo did not make is never deleted).
-    overwrite: bool = False
+    # The simulated recording.
+    dataset: DemoDatasetConfig = field(default_factory=DemoDatasetConfig)
+    # The classifier.
+    policy: DemoPolicyConfig = field(default_factory=DemoPolicyConfig)
+    # lerobot-train's steps, batch size and data loader processes.
+    train: DemoTrainConfig = field(default_factory=DemoTrainConfig)
+    # Show progress bars.
+    progress: bool = True
 
     def __post_init__(self) -> None:
         """Every argument is checked here, before minutes of simulation and before anything is deleted."""
@@ -81,10 +124,10 @@ class DemoConfig:
             raise DenseTactError(
                 f"Unknown --flow_method={self.flow_method!r}; choose one of {list(FLOW_METHODS)}."
             )
-        unknown = [name for name in self.inputs if name not in INPUTS]
-        if unknown or not self.inputs:
+        unknown = [name for name in self.policy.inputs if name not in INPUTS]
+        if unknown or not self.policy.inputs:
             raise DenseTactError(
-                f"Unknown or empty --inputs {unknown or self.inputs}: choose from {list(INPUTS)}."
+                f"Unknown or empty --policy.inputs {unknown or self.policy.inputs}: choose from {list(INPUTS)}."
             )
         _, n_val, n_test = split_counts(self.episodes_per_class)
         if not (n_val and n_test):
@@ -92,15 +135,24 @@ class DemoConfig:
                 f"--episodes_per_class={self.episodes_per_class} leaves no validation or test trial per class "
                 f"(the split holds out 15% + 15% of each class): use at least 3, better 10."
             )
-        for name in ("steps", "batch_size", "n_frames", "frame_stride", "width", "height", "sim_workers"):
-            if getattr(self, name) < 1:
-                raise DenseTactError(f"--{name} must be at least 1, got {getattr(self, name)}.")
+        counts = {
+            "--train.steps": self.train.steps,
+            "--train.batch_size": self.train.batch_size,
+            "--policy.n_frames": self.policy.n_frames,
+            "--policy.frame_stride": self.policy.frame_stride,
+            "--width": self.width,
+            "--height": self.height,
+            "--num_workers": self.num_workers,
+        }
+        for flag, value in counts.items():
+            if value is not None and value < 1:
+                raise DenseTactError(f"{flag} must be at least 1, got {value}.")
 
 
 def train_command(
     cfg: DemoConfig, repo_id: str, root: Path, train_episodes: list[int], output_dir: Path
 ) -> list[str]:
-    """The demo's ``lerobot-train`` command: the classifier with ``cfg.inputs`` on the train episodes."""
+    """The demo's ``lerobot-train`` command: the classifier of ``cfg.policy`` on the train episodes."""
     return [
         str(Path(sys.executable).with_name("lerobot-train")),
         "--policy.type=layer_classifier",
@@ -109,14 +161,14 @@ def train_command(
         f"--dataset.episodes={json.dumps(train_episodes)}",
         "--policy.device=cpu",
         f"--dataset.video_backend={VIDEO_BACKEND}",
-        f"--policy.inputs=[{','.join(cfg.inputs)}]",
-        f"--policy.n_frames={cfg.n_frames}",
-        f"--policy.frame_stride={cfg.frame_stride}",
-        f"--steps={cfg.steps}",
-        f"--batch_size={cfg.batch_size}",
-        f"--num_workers={cfg.num_workers}",
-        f"--save_freq={cfg.steps}",
-        f"--log_freq={max(1, cfg.steps // 20)}",
+        f"--policy.inputs=[{','.join(cfg.policy.inputs)}]",
+        f"--policy.n_frames={cfg.policy.n_frames}",
+        f"--policy.frame_stride={cfg.policy.frame_stride}",
+        f"--steps={cfg.train.steps}",
+        f"--batch_size={cfg.train.batch_size}",
+        f"--num_workers={cfg.train.num_workers}",
+        f"--save_freq={cfg.train.steps}",
+        f"--log_freq={max(1, cfg.train.steps // 20)}",
         tracking_off_flag(),
         f"--output_dir={output_dir}",
     ]
@@ -148,7 +200,7 @@ def _say(step: str, command: list[str] | None = None) -> None:
 
 def demo(cfg: DemoConfig) -> dict:
     from lerobot_densetact.cli.evaluate import EvaluateConfig, PolicyRef, evaluate
-    from lerobot_densetact.cli.prepare import PrepareConfig, prepare
+    from lerobot_densetact.cli.prepare import PrepareConfig, PreparedDatasetRef, prepare
     from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
     from lerobot_densetact.data.split import load_split
 
@@ -170,24 +222,29 @@ def demo(cfg: DemoConfig) -> dict:
     name = f"{cfg.material}_sim"
     raw_root, flow_root = out / "data" / name, out / "data" / f"{name}_flow"
 
+    # The flags the demo gives each of its steps besides its datasets, printed only where they are given.
+    shared = [f"--num_workers={cfg.num_workers}"] if cfg.num_workers is not None else []
+    shared += [] if cfg.progress else ["--progress=false"]
     start = time.perf_counter()
     _say(
         "1/4 simulate",
         [
             "densetact", "simulate", f"--material={cfg.material}", f"--episodes_per_class={cfg.episodes_per_class}",
             f"--seed={cfg.seed}", f"--width={cfg.width}", f"--height={cfg.height}",
-            f"--dataset.repo_id=local/{name}", f"--dataset.root={raw_root}", f"--dataset.video={str(cfg.video).lower()}", f"--num_workers={cfg.sim_workers}",
+            f"--dataset.repo_id=local/{name}", f"--dataset.root={raw_root}",
+            f"--dataset.video={str(cfg.dataset.video).lower()}", *shared,
         ],
     )  # fmt: skip
     simulate(
         SimulateConfig(
-            dataset=SimulateDatasetConfig(repo_id=f"local/{name}", root=raw_root, video=cfg.video),
+            dataset=SimulateDatasetConfig(repo_id=f"local/{name}", root=raw_root, video=cfg.dataset.video),
             material=cfg.material,
             episodes_per_class=cfg.episodes_per_class,
             seed=cfg.seed,
             width=cfg.width,
             height=cfg.height,
-            num_workers=cfg.sim_workers,
+            num_workers=cfg.num_workers,
+            progress=cfg.progress,
         )
     )
     timings["simulate_s"] = time.perf_counter() - start
@@ -200,14 +257,17 @@ def demo(cfg: DemoConfig) -> dict:
             "prepare",
             f"--dataset.repo_id=local/{name}",
             f"--dataset.root={raw_root}",
-            f"--method={cfg.flow_method}",
+            f"--flow_method={cfg.flow_method}",
+            *shared,
         ],
     )
     prepare(
         PrepareConfig(
             dataset=DatasetRef(f"local/{name}", str(raw_root)),
-            output=DatasetRef(f"local/{name}_flow", str(flow_root)),
-            method=cfg.flow_method,
+            output=PreparedDatasetRef(f"local/{name}_flow", str(flow_root)),
+            flow_method=cfg.flow_method,
+            num_workers=cfg.num_workers,
+            progress=cfg.progress,
         )
     )
     timings["prepare_s"] = time.perf_counter() - start
@@ -226,13 +286,15 @@ def demo(cfg: DemoConfig) -> dict:
     eval_dir = out / "evaluate"
     _say(
         "4/4 evaluate",
-        ["densetact", "evaluate", f"--policy.path={model}", f"--dataset.repo_id=local/{name}_flow", f"--dataset.root={flow_root}", f"--output_dir={eval_dir}"],
+        ["densetact", "evaluate", f"--policy.path={model}", f"--dataset.repo_id=local/{name}_flow", f"--dataset.root={flow_root}", f"--output_dir={eval_dir}",
+         *([] if cfg.progress else ["--progress=false"])],
     )  # fmt: skip
     results = evaluate(
         EvaluateConfig(
             policy=PolicyRef(str(model)),
             dataset=DatasetRef(f"local/{name}_flow", str(flow_root)),
             output_dir=str(eval_dir),
+            progress=cfg.progress,
         )
     )
     timings["evaluate_s"] = time.perf_counter() - start

@@ -14,8 +14,8 @@ frame, as the streaming detector holds it when the trial ends; ``--windows=first
 frame 0, ``--windows=all`` to average windows), accuracy, per-class accuracy, confusion matrix and t-SNE
 PNGs, a static-grasp kNN baseline and the pre-contact confound probe, which warns when the recording order
 may be what the model measures (:mod:`lerobot_densetact.eval.baseline`), ``results.json``; the checkpoint
-gets ``test_results.json`` and an updated model card, which ``--push_to_hub=true
---repo_id=me/layer_classifier`` uploads with the checkpoint. See docs/classifier.md.
+gets ``test_results.json`` and an updated model card, which ``--policy.push_to_hub=true
+--policy.repo_id=me/layer_classifier`` uploads with the checkpoint. See docs/classifier.md.
 """
 
 from __future__ import annotations
@@ -34,17 +34,31 @@ logger = logging.getLogger(__name__)
 
 @dataclass
 class PolicyRef:
+    """The checkpoint evaluated, with the flags of LeRobot's policy config: ``--policy.path``,
+    ``--policy.device``, ``--policy.push_to_hub``, ``--policy.repo_id``, ``--policy.private``."""
+
     # Folder of a trained checkpoint (`.../checkpoints/<step>/pretrained_model`); with --checkpoint=best_val,
     # the training run's output folder (or any of its checkpoints).
     path: str = ""
+    # Torch device to run it on, e.g. cpu, cuda, cuda:0, mps.
+    device: str = "cpu"
+    # Then upload the evaluated checkpoint to the Hub model repo --policy.repo_id, with the plugin's model
+    # card (training data and its revision, test accuracy with its interval). On LeRobot 0.7,
+    # `lerobot-train --policy.push_to_hub=true` uploads LeRobot's generic card, before any evaluation.
+    push_to_hub: bool = False
+    # The Hub model repo to upload to: `<your Hub user or organisation>/<name>`.
+    repo_id: str | None = None
+    # Upload it as a private model.
+    private: bool = False
 
 
 @dataclass
 class EvaluateConfig:
+    # The trained checkpoint.
     policy: PolicyRef = field(default_factory=PolicyRef)
     # The prepared dataset (from `densetact prepare`, holding meta/split.json), e.g. `me/cloth_flow`.
     dataset: DatasetRef = field(default_factory=DatasetRef)
-    # Output folder; default outputs/evaluate/<dataset name>.
+    # Output folder. Default: outputs/evaluate/<dataset name>.
     output_dir: str | None = None
     # Which split of meta/split.json to evaluate on.
     split: str = "test"
@@ -55,25 +69,24 @@ class EvaluateConfig:
     # (no validation improvement for 100 epochs, past epoch --early_stop_min_epochs, and the epoch's mean
     # training loss steady to 1e-4); `none`, all of them.
     early_stop: str = "original"
+    # The epoch before which the `original` early stop does not stop.
     early_stop_min_epochs: int = 300
     # `last`: the window ending at each episode's last frame (the streaming detector's at the trial's end);
     # `first`: the window from frame 0; `all`: the average of windows every n_frames/2 frames.
     windows: str = "last"
+    # Windows a forward pass of the classifier takes (more than one only with --windows=all).
     batch_size: int = 4
-    # Neighbours of the static-grasp kNN baseline, and the frames before the rub it averages.
+    # Neighbours of the static-grasp kNN baseline.
     knn_k: int = 5
+    # Frames before the rub that the static-grasp baseline averages.
     grasp_frames: int = 5
+    # Draw the t-SNE figures of the classifier's latent and of the static-grasp features.
     tsne: bool = True
     # Write test_results.json, the updated model card (README.md) and the streaming detector's settling
     # threshold, calibrated on the val split (detector.json), beside the checkpoint.
     update_checkpoint: bool = True
-    device: str = "cpu"
-    # Then upload the evaluated checkpoint to the Hub model repo `--repo_id`, with the plugin's model card
-    # (training data and its revision, test accuracy with its interval). On LeRobot 0.7,
-    # `lerobot-train --policy.push_to_hub=true` uploads LeRobot's generic card, before any evaluation.
-    push_to_hub: bool = False
-    repo_id: str | None = None
-    private: bool = False
+    # Show progress bars.
+    progress: bool = True
 
     def __post_init__(self) -> None:
         from lerobot_densetact.eval.checkpoint import CHECKPOINT_CHOICES
@@ -84,18 +97,20 @@ class EvaluateConfig:
             )
         if self.early_stop not in ("original", "none"):
             raise DenseTactError(f"--early_stop must be 'original' or 'none', got {self.early_stop!r}.")
-        if not self.push_to_hub:
+        if not self.policy.push_to_hub:
             return
         if not self.update_checkpoint:
             raise DenseTactError(
-                "--push_to_hub=true uploads the checkpoint with its test results, which "
+                "--policy.push_to_hub=true uploads the checkpoint with its test results, which "
                 "--update_checkpoint=false keeps from being written: drop one of them."
             )
-        if not self.repo_id:
-            raise DenseTactError("--push_to_hub=true needs --repo_id=<your Hub user or organisation>/<name>.")
+        if not self.policy.repo_id:
+            raise DenseTactError(
+                "--policy.push_to_hub=true needs --policy.repo_id=<your Hub user or organisation>/<name>."
+            )
         from lerobot_densetact.data.card import check_pushable
 
-        check_pushable(self.repo_id, "--push_to_hub", "--repo_id")
+        check_pushable(self.policy.repo_id, "--policy.push_to_hub", "--policy.repo_id")
 
 
 def evaluate(cfg: EvaluateConfig) -> dict:
@@ -145,7 +160,7 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     policy_path = Path(cfg.policy.path)
     if cfg.checkpoint == "best_val":
         policy_path, selection = select_checkpoint(cfg, meta, split, fingerprint)
-    policy, pre = load_policy(policy_path, device=cfg.device)
+    policy, pre = load_policy(policy_path, device=cfg.policy.device)
     policy.check_dataset(meta)
     model_cfg = policy.config
     check_not_trained_on(model_cfg, episodes, cfg.split, cfg.dataset.repo_id, fingerprint)
@@ -162,7 +177,9 @@ def evaluate(cfg: EvaluateConfig) -> dict:
     task_of = task_lookup(meta)
 
     labels, preds, probs_all, latents, test_grasp, test_early = [], [], [], [], [], []
-    for ep in tqdm(episodes, desc=f"Evaluating {cfg.split} episodes", unit="episode"):
+    for ep in tqdm(
+        episodes, desc=f"Evaluating {cfg.split} episodes", unit="episode", disable=not cfg.progress
+    ):
         arrays = reader.episode(ep)
         probs, latent = predict_episode(
             policy, pre, model_inputs(arrays), task_of(ep), cfg.windows, cfg.batch_size
@@ -205,7 +222,12 @@ def evaluate(cfg: EvaluateConfig) -> dict:
 
     if test_grasp and train_eps:
         train_x, train_early, train_y = [], [], []
-        for ep in tqdm(train_eps, desc="Static-grasp baseline: training episodes", unit="episode"):
+        for ep in tqdm(
+            train_eps,
+            desc="Static-grasp baseline: training episodes",
+            unit="episode",
+            disable=not cfg.progress,
+        ):
             layers = parse_task(task_of(ep)).layers
             if layers < NUM_CLASSES:
                 state = reader.episode(ep)[OBS_STATE]
@@ -251,14 +273,15 @@ def evaluate(cfg: EvaluateConfig) -> dict:
             task_of,
             meta.fps,
             policy_path,
+            cfg.progress,
         )
     (out_dir / "results.json").write_text(json.dumps(results, indent=2))
     if cfg.update_checkpoint:
         write_results_beside_checkpoint(policy, policy_path, results)
-    if cfg.push_to_hub:
+    if cfg.policy.push_to_hub:
         from lerobot_densetact.policies.layer_classifier.model_card import push_checkpoint
 
-        results["pushed"] = push_checkpoint(str(policy_path), cfg.repo_id, cfg.private)
+        results["pushed"] = push_checkpoint(str(policy_path), cfg.policy.repo_id, cfg.policy.private)
         logger.info(f"Evaluated checkpoint pushed: {results['pushed']}")
     return results
 
@@ -328,8 +351,10 @@ def select_checkpoint(cfg: EvaluateConfig, meta, split: dict, fingerprint: str) 
         )
     candidates = find_checkpoints(cfg.policy.path)
     task_of = task_lookup(meta)
-    for candidate in tqdm(candidates, desc="Validation loss of each checkpoint", unit="checkpoint"):
-        policy, pre = load_policy(candidate.path, device=cfg.device)
+    for candidate in tqdm(
+        candidates, desc="Validation loss of each checkpoint", unit="checkpoint", disable=not cfg.progress
+    ):
+        policy, pre = load_policy(candidate.path, device=cfg.policy.device)
         policy.check_dataset(meta)
         check_not_trained_on(policy.config, val, "val", cfg.dataset.repo_id, fingerprint)
         reader, model_inputs = episode_reader(policy, meta, with_state=False)
@@ -361,7 +386,9 @@ def select_checkpoint(cfg: EvaluateConfig, meta, split: dict, fingerprint: str) 
     return best.path, record
 
 
-def calibrate_detector(policy, preprocessor, read, episodes, task_of, fps: float, checkpoint: Path) -> dict:
+def calibrate_detector(
+    policy, preprocessor, read, episodes, task_of, fps: float, checkpoint: Path, progress: bool = True
+) -> dict:
     """Stream the ``episodes`` (the val split) through a :class:`LayerDetector` frame by frame, calibrate
     when its estimate may be acted on, and write ``detector.json`` beside the checkpoint. ``read(ep)``
     gives an episode's model inputs."""
@@ -378,7 +405,12 @@ def calibrate_detector(policy, preprocessor, read, episodes, task_of, fps: float
     detector = LayerDetector(policy, preprocessor)
 
     def val_episodes():
-        for ep in tqdm(episodes, desc="Calibrating the streaming detector on val episodes", unit="episode"):
+        for ep in tqdm(
+            episodes,
+            desc="Calibrating the streaming detector on val episodes",
+            unit="episode",
+            disable=not progress,
+        ):
             arrays = read(ep)
             flows = {s: arrays[FLOW_FEATURES[s]] for s in detector.sensors}
             state = arrays[OBS_STATE] if detector.uses_state else None

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_densetact.cli.command import run_command
-from lerobot_densetact.cli.options import DatasetRef, check_split_flags, tracking_off_flag
+from lerobot_densetact.cli.options import HubDatasetRef, check_split_flags, tracking_off_flag
 from lerobot_densetact.constants import FLOW_SHAPE, NUM_CLASSES, TACTILE_LEFT, TACTILE_RIGHT
 from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED
 from lerobot_densetact.errors import DenseTactError
@@ -43,6 +43,14 @@ MIB = 1024**2
 
 
 @dataclass
+class PaperDatasetRef(HubDatasetRef):
+    """The dataset written from the release, and its Hub flags."""
+
+    # Its identifier. Default: `local/paper_<material>` (give your Hub name to push it).
+    repo_id: str = ""
+
+
+@dataclass
 class ImportPaperConfig:
     # Folder holding one material's NPZ files of the release (calibrated_flow_data_{k}_layers.npz,
     # uncalibrated_flow_data_{k}_layers.npz, wrench_data_{k}_layers.npz, joint_data_{k}_layers.npz), as
@@ -50,9 +58,9 @@ class ImportPaperConfig:
     npz_dir: str = ""
     # Which material those files are: cloth or paper. It goes into every task string (`2 layers of cloth`).
     material: str = ""
-    # The dataset to write: --dataset.repo_id (default local/paper_<material>) and --dataset.root (default
-    # $HF_LEROBOT_HOME/<repo_id>).
-    dataset: DatasetRef = field(default_factory=DatasetRef)
+    # The dataset to write, and whether to upload it (with the DenseTact dataset card, which names the
+    # paper's release as its origin).
+    dataset: PaperDatasetRef = field(default_factory=PaperDatasetRef)
     # Layer counts to import, e.g. --classes='[0,1]' for part of the release (less time and disk). The classes
     # are loaded one at a time, each NPZ whole, so the memory needed is that of the largest class imported
     # (the command says how much before it loads anything).
@@ -61,19 +69,16 @@ class ImportPaperConfig:
     overwrite: bool = False
     # The per-class split: `paper` (default: each class in file order, the first int(0.70 n) trials train,
     # up to int(0.85 n) val, the rest test, as the paper's code splits) or `seeded` (densetact prepare's
-    # permutation seeded with --split_seed); with these train/val/test fractions.
+    # permutation seeded with --split_seed); with --split_fractions.
     split_rule: str = "paper"
+    # Seed of the `seeded` split's permutation.
     split_seed: int = DEFAULT_SPLIT_SEED
+    # The train, val and test fractions of each class.
     split_fractions: list[float] = field(default_factory=lambda: list(DEFAULT_FRACTIONS))
     # Parquet compression of the data files: zstd (default) or snappy.
     compression: str = "zstd"
     # Show a progress bar per class.
     progress: bool = True
-    # Upload the dataset to the Hub as --dataset.repo_id (not a local/... name), with the DenseTact dataset
-    # card (which names the paper's release as its origin), as densetact prepare --push_to_hub does.
-    push_to_hub: bool = False
-    private: bool = False
-    tags: list[str] | None = None
 
 
 @dataclass
@@ -273,10 +278,10 @@ def import_paper(cfg: ImportPaperConfig) -> ImportPaperResult:
         if cfg.dataset.root is not None
         else Path(HF_LEROBOT_HOME) / repo_id
     )
-    if cfg.push_to_hub:
+    if cfg.dataset.push_to_hub:
         from lerobot_densetact.data.card import check_pushable
 
-        check_pushable(repo_id, "--push_to_hub", "--dataset.repo_id")
+        check_pushable(repo_id, "--dataset.push_to_hub", "--dataset.repo_id")
     npz_dir = Path(cfg.npz_dir).expanduser()
     info = check_release(npz_dir, classes)
     trials = {k: arrays["joint"][0][0] for k, arrays in info.items()}
@@ -320,10 +325,10 @@ def import_paper(cfg: ImportPaperConfig) -> ImportPaperResult:
         split_rule=cfg.split_rule,
         checked=checked,
     )
-    if cfg.push_to_hub:
+    if cfg.dataset.push_to_hub:
         from lerobot_densetact.data.card import push_dataset
 
-        push_dataset(LeRobotDataset(repo_id, root=root), cfg.tags, cfg.private)
+        push_dataset(LeRobotDataset(repo_id, root=root), cfg.dataset.tags, cfg.dataset.private)
     return ImportPaperResult(
         root=Path(result.root),
         repo_id=repo_id,
@@ -332,7 +337,7 @@ def import_paper(cfg: ImportPaperConfig) -> ImportPaperResult:
         frames=result.num_frames,
         split=result.split,
         seconds=result.seconds,
-        pushed=cfg.push_to_hub,
+        pushed=cfg.dataset.push_to_hub,
         held=result.held,
     )
 

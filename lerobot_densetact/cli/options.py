@@ -1,7 +1,9 @@
 """The flag groups that several ``densetact`` commands take, defined once, so that the commands share this
 module instead of importing one another: the dataset reference (``--dataset.repo_id``,
-``--dataset.root``), the check of the split flags, and the ``lerobot-train`` flag that turns experiment
-tracking off in the commands a run prints or starts."""
+``--dataset.root``), a written dataset's Hub flags (``.push_to_hub``, ``.private``, ``.tags``, as
+``lerobot-record`` names them), the check of the split flags, and the ``lerobot-train`` flag that turns
+experiment tracking off in the commands a run prints or starts. The rules the flags follow are in
+docs/architecture.md, "Flags"."""
 
 from __future__ import annotations
 
@@ -23,6 +25,20 @@ class DatasetRef:
         """Refuse a reference with no repo id, which every command that reads a dataset needs."""
         if not self.repo_id:
             raise DenseTactError("--dataset.repo_id is required (and usually --dataset.root).")
+
+
+@dataclass
+class HubDatasetRef(DatasetRef):
+    """A dataset a command writes and can upload, with ``lerobot-record``'s Hub flags."""
+
+    # Upload the dataset to the Hub as its repo_id once written (`<your Hub user or organisation>/<name>`,
+    # not `local/...`), as lerobot-record's --dataset.push_to_hub does, with a DenseTact dataset card
+    # (lerobot_densetact/data/card.py).
+    push_to_hub: bool = False
+    # Upload it as a private dataset.
+    private: bool = False
+    # The uploaded dataset's tags, besides densetact, tactile and layer-detection.
+    tags: list[str] | None = None
 
 
 def check_split_flags(rule: str, fractions: list[float]) -> None:

@@ -1,9 +1,9 @@
 """`densetact prepare`: tactile optical flow and the train/val/test split, as a training-ready dataset.
 
     densetact prepare --dataset.repo_id=me/cloth --dataset.root=data/cloth
-    densetact prepare --dataset.repo_id=me/cloth --dataset.root=data/cloth --method=farneback \\
+    densetact prepare --dataset.repo_id=me/cloth --dataset.root=data/cloth --flow_method=farneback \\
         --output.root=data/cloth_paper_flow --overwrite=true
-    densetact prepare --dataset.repo_id=me/cloth --dataset.root=data/cloth --push_to_hub=true
+    densetact prepare --dataset.repo_id=me/cloth --dataset.root=data/cloth --output.push_to_hub=true
     densetact prepare --dataset.repo_id=me/cloth --dataset.root=data/cloth --resume=true   # after a Ctrl-C
 
 Reads a recorded dataset (lerobot-record or densetact simulate) and writes ``<repo_id>_flow`` at
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot_densetact.cli.command import run_command
-from lerobot_densetact.cli.options import DatasetRef, check_split_flags
+from lerobot_densetact.cli.options import DatasetRef, HubDatasetRef, check_split_flags
 from lerobot_densetact.constants import FLOW_FEATURES, FRAME_INTERVAL_FEATURES
 from lerobot_densetact.data.split import DEFAULT_FRACTIONS, DEFAULT_SPLIT_SEED
 from lerobot_densetact.errors import DenseTactError
@@ -35,38 +35,45 @@ logger = logging.getLogger(__name__)
 
 
 @dataclass
+class PreparedDatasetRef(HubDatasetRef):
+    """The prepared dataset written, and its Hub flags."""
+
+    # Its identifier. Default: `<dataset.repo_id>_flow`.
+    repo_id: str = ""
+    # Its folder. Default: `<dataset.root>_flow`, or $HF_LEROBOT_HOME/<dataset.repo_id>_flow without
+    # --dataset.root.
+    root: str | None = None
+
+
+@dataclass
 class PrepareConfig:
     # The recorded dataset to read.
     dataset: DatasetRef = field(default_factory=DatasetRef)
-    # Where to write the prepared dataset. Default: repo_id `<dataset.repo_id>_flow`, root
-    # `<dataset.root>_flow`.
-    output: DatasetRef = field(default_factory=DatasetRef)
+    # The prepared dataset to write, and whether to upload it (with a DenseTact dataset card: its flow
+    # method, split, classes).
+    output: PreparedDatasetRef = field(default_factory=PreparedDatasetRef)
     # Optical-flow method: farneback (the paper's, slow), farneback_half (default), farneback_quarter,
     # dis_ultrafast. See docs/flow.md.
-    method: str = DEFAULT_FLOW_METHOD
+    flow_method: str = DEFAULT_FLOW_METHOD
     # Replace an existing output dataset.
     overwrite: bool = False
     # Finish the output that a stopped prepare left: flow for the episodes it lacks, then the split and stats.
     resume: bool = False
-    # Processes computing flow (default: all CPU cores; 1 computes in the main process).
+    # Processes computing flow (default: one per CPU core; 1 computes in the main process).
     num_workers: int | None = None
     # The per-class split over episodes: `seeded` (a permutation seeded with --split_seed) or `paper` (each
     # class in episode order, cut at int(0.70 n) and int(0.85 n), as the paper's code splits; see
-    # docs/flow.md), with these train/val/test fractions.
+    # docs/flow.md), with --split_fractions.
     split_rule: str = "seeded"
+    # Seed of the `seeded` split's permutation.
     split_seed: int = DEFAULT_SPLIT_SEED
+    # The train, val and test fractions of each class.
     split_fractions: list[float] = field(default_factory=lambda: list(DEFAULT_FRACTIONS))
     # Parquet compression of the data files: zstd (default, smaller; benchmarks/bench_flow.py) or snappy
     # (LeRobot's).
     compression: str = "zstd"
     # Show a progress bar.
     progress: bool = True
-    # Upload the prepared dataset to the Hub as `--output.repo_id` (by default `<dataset.repo_id>_flow`), as
-    # lerobot-record's --dataset.push_to_hub does, with a DenseTact dataset card (its flow method, split,
-    # classes; lerobot_densetact/data/card.py) and the tags densetact, tactile, layer-detection besides these.
-    push_to_hub: bool = False
-    private: bool = False
-    tags: list[str] | None = None
 
     def __post_init__(self) -> None:
         if self.resume and self.overwrite:
@@ -104,7 +111,7 @@ def prepare(cfg: PrepareConfig):
     start = time.perf_counter()
     cfg.dataset.require()
     try:
-        flow_method = get_flow_method(cfg.method)
+        flow_method = get_flow_method(cfg.flow_method)
     except ValueError as err:
         raise DenseTactError(str(err)) from None
     check_compression(cfg.compression)
@@ -114,10 +121,10 @@ def prepare(cfg: PrepareConfig):
     )
     output_repo_id = cfg.output.repo_id or default_repo
     output_root = Path(cfg.output.root).expanduser() if cfg.output.root is not None else default_root
-    if cfg.push_to_hub:
+    if cfg.output.push_to_hub:
         from lerobot_densetact.data.card import check_pushable
 
-        check_pushable(output_repo_id, "--push_to_hub", "--output.repo_id")
+        check_pushable(output_repo_id, "--output.push_to_hub", "--output.repo_id")
 
     meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=source_root)
     checks.check_tactile_features(meta.features, source_root)
@@ -193,12 +200,12 @@ def prepare(cfg: PrepareConfig):
         compression=cfg.compression,
         split_rule=cfg.split_rule,
     )
-    if cfg.push_to_hub:
+    if cfg.output.push_to_hub:
         from lerobot.datasets import LeRobotDataset
 
         from lerobot_densetact.data.card import push_dataset
 
-        push_dataset(LeRobotDataset(output_repo_id, root=output_root), cfg.tags, cfg.private)
+        push_dataset(LeRobotDataset(output_repo_id, root=output_root), cfg.output.tags, cfg.output.private)
     return PrepareResult(
         held=held,
         root=output_root,

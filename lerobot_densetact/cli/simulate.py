@@ -44,7 +44,8 @@ from tqdm import tqdm
 
 from lerobot_densetact.cameras.densetact import DenseTactCameraConfig
 from lerobot_densetact.cli.command import run_command
-from lerobot_densetact.constants import FPS, MAX_LAYERS, VIDEO_BACKEND
+from lerobot_densetact.cli.options import HubDatasetRef
+from lerobot_densetact.constants import FPS, MAX_LAYERS, TACTILE_SENSORS, VIDEO_BACKEND
 from lerobot_densetact.data.card import check_pushable, push_dataset
 from lerobot_densetact.data.labels import format_task
 from lerobot_densetact.data.simulated import (
@@ -74,40 +75,57 @@ ORDERS = ("blocked", "interleaved")
 
 
 @dataclass
-class SimulateDatasetConfig:
+class RecordingEncoderConfig(RGBEncoderConfig):
+    """LeRobot's video encoder settings, with the quality the tactile videos need."""
+
+    # Quality level: lower means better quality and larger files. 10 instead of LeRobot's 30: at crf 30 a
+    # small tactile video loses a noticeable part of its optical flow (benchmarks/bench_flow.py); crf 10
+    # keeps the error near 3 percent of the mean magnitude.
+    crf: int | float | None = RECORDING_CRF
+
+
+@dataclass
+class SimulateDatasetConfig(HubDatasetRef):
+    """The dataset recorded, with lerobot-record's flags for it (``--dataset.video``, ...)."""
+
+    # Dataset identifier, e.g. `me/cloth_sim`.
     repo_id: str = "local/densetact_sim"
-    # Where the dataset is written; LeRobot's cache (~/.cache/huggingface/lerobot/<repo_id>) by default.
-    root: Path | None = None
+    # Encode the tactile frames as video (AV1, as lerobot-record does); false: lossless images in the data
+    # files, larger on disk and faster to write and read back.
     video: bool = True
-    # AV1 at crf 10 instead of LeRobot's 30: at crf 30 a small tactile video loses a noticeable part of its
-    # optical flow (benchmarks/bench_flow.py); crf 10 keeps the error near 3 percent of the mean magnitude.
-    rgb_encoder: RGBEncoderConfig = field(default_factory=lambda: RGBEncoderConfig(crf=RECORDING_CRF))
-    # Upload the dataset to the Hub as `<repo_id>` when recorded, as lerobot-record's flag does, with a card
-    # that says it is simulated (lerobot_densetact/data/card.py) and the tags densetact, tactile,
-    # layer-detection besides these.
-    push_to_hub: bool = False
-    private: bool = False
-    tags: list[str] | None = None
-    image_writer_threads: int = 4
-    # Replace an existing dataset at `root` instead of refusing to touch it.
-    overwrite: bool = False
+    # The video encoder (LeRobot's), e.g. --dataset.rgb_encoder.crf=20.
+    rgb_encoder: RecordingEncoderConfig = field(default_factory=RecordingEncoderConfig)
+    # Threads writing the frames as images on disk, per camera (lerobot-record's flag; 0: in the main
+    # thread).
+    num_image_writer_threads_per_camera: int = 2
 
 
 @dataclass
 class SimulateConfig:
+    # The dataset to record.
     dataset: SimulateDatasetConfig = field(default_factory=SimulateDatasetConfig)
+    # The material of the sheets: cloth or paper (lerobot_densetact.sim.MATERIALS).
     material: str = "cloth"
+    # The layer counts to record, each a class.
     layers: list[int] = field(default_factory=lambda: [0, 1, 2, 3])
+    # Trials recorded per layer count.
     episodes_per_class: int = 8
+    # Seed of the session: each trial's seed is derived from it and the trial alone (sim.session.trial_seed).
     seed: int = 0
-    # Tactile image size. The real sensor gives 1024x768; flow is always expressed at that scale.
+    # Tactile image width (px). The real sensor gives 1024x768; flow is always expressed at that scale.
     width: int = 1024
+    # Tactile image height (px).
     height: int = 768
+    # Frames per second, of the cameras and the recording.
     fps: int = FPS
+    # The grasp force (N) at which the gripper stops closing (the densetact_gripper's
+    # --robot.grasp_force_threshold).
     grasp_force_threshold: float = 1.4
     # Processes, each with a simulated gripper of its own (default: one per CPU core; 2 on a 2-core
     # machine halves the time). The trials are the same whatever the number.
     num_workers: int | None = None
+    # The trial each episode runs: the densetact_rub teleoperator's settings, as lerobot-record takes them
+    # (e.g. --teleop.rub_period_s=2).
     teleop: DenseTactRubConfig = field(default_factory=DenseTactRubConfig)
     # The order in which the trials are recorded, and so the episodes' order: "blocked" (every trial of 0
     # layers, then of 1, ...: how a person records class by class, as the paper did) or "interleaved" (the
@@ -117,16 +135,20 @@ class SimulateConfig:
     # the wrench network's offsets, humidity; `sim.materials.SessionDrift`), as a multiple of its nominal
     # size, from the first trial recorded to the last. 0: every trial draws them independently.
     drift: float = 0.0
+    # Replace an existing dataset at --dataset.root instead of refusing to touch it.
+    overwrite: bool = False
     # Continue a partial run at --dataset.root (one stopped by Ctrl-C, or the parts a killed one left): keep
     # what it finished and record only the trials it lacks, the ones an uninterrupted run would have
     # recorded. The settings that shape a trial must be the partial run's; more --episodes_per_class or
     # --layers extend it.
     resume: bool = False
+    # Show a progress bar.
+    progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.resume and self.dataset.overwrite:
+        if self.resume and self.overwrite:
             raise DenseTactError(
-                "--resume=true keeps the dataset and --dataset.overwrite=true replaces it: give one of them."
+                "--resume=true keeps the dataset and --overwrite=true replaces it: give one of them."
             )
         if self.dataset.push_to_hub:
             check_pushable(self.dataset.repo_id, "--dataset.push_to_hub", "--dataset.repo_id")
@@ -161,7 +183,7 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     if cfg.resume:
         done = resumable_trials(root, parts, run)
     else:
-        make_room_for_a_new_run(root, cfg.dataset.overwrite)
+        make_room_for_a_new_run(root, cfg.overwrite)
         done = set()
     all_trials = recording_order(cfg)
     trials = [t for t in all_trials if t not in done]
@@ -174,7 +196,12 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
         frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
         workers = max(1, min(cfg.num_workers or os.cpu_count() or 1, len(trials)))
         try:
-            with tqdm(total=len(trials) * frames_per_trial, desc="simulating trials", unit="frame") as bar:
+            with tqdm(
+                total=len(trials) * frames_per_trial,
+                desc="simulating trials",
+                unit="frame",
+                disable=not cfg.progress,
+            ) as bar:
                 if workers == 1:
                     record_trials(cfg, trials, parts, bar.update)
                 else:
@@ -301,7 +328,7 @@ def record_trials(
                 robot_type=robot.name,
                 features=features,
                 use_videos=cfg.dataset.video,
-                image_writer_threads=cfg.dataset.image_writer_threads,
+                image_writer_threads=cfg.dataset.num_image_writer_threads_per_camera * len(TACTILE_SENSORS),
                 rgb_encoder=cfg.dataset.rgb_encoder,
                 video_backend=VIDEO_BACKEND,
             )

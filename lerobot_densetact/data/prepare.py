@@ -391,7 +391,7 @@ def check_resumable(root: Path, done: Progress, meta, source_root: Path, method:
         raise DenseTactError(
             f"--resume=true: {root} was being prepared from {done.source_root} ({done.source_episodes} "
             f"episodes) with method {done.method}, not from {source} ({meta.total_episodes} episodes) with "
-            f"{method}. Give the same --dataset.root and --method, or start over with --overwrite=true."
+            f"{method}. Give the same --dataset.root and --flow_method, or start over with --overwrite=true."
         )
 
 

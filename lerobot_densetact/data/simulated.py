@@ -72,7 +72,7 @@ def start_parts(parts: Path, run: dict) -> None:
 
 def make_room_for_a_new_run(root: Path, overwrite: bool) -> None:
     """Refuse to start over a partial run without being told what to do with it: its finished trials are
-    kept with --resume=true or deleted with --dataset.overwrite=true, never deleted silently."""
+    kept with --resume=true or deleted with --overwrite=true, never deleted silently."""
     stranded = sorted(root.parent.glob(f".{root.name}.part*"))  # `.parts`, and older versions' `.partN`
     manifest = read_manifest(root) if root.is_dir() else None
     if not overwrite:
@@ -80,15 +80,15 @@ def make_room_for_a_new_run(root: Path, overwrite: bool) -> None:
             raise DenseTactError(
                 f"{stranded[0]} holds {len(finished_trials(parts_dir(root)))} finished trial(s) of an "
                 f"interrupted `densetact simulate` into {root}. Pass --resume=true to keep them and record "
-                f"the rest, or --dataset.overwrite=true to delete them and start again."
+                f"the rest, or --overwrite=true to delete them and start again."
             )
         if manifest is not None:
             raise DenseTactError(
                 f"{root} already holds {len(manifest['trials'])} simulated trial(s). Pass --resume=true to "
-                f"record the trials it lacks, --dataset.overwrite=true to replace it, or choose another "
+                f"record the trials it lacks, --overwrite=true to replace it, or choose another "
                 f"--dataset.root."
             )
-    make_room(root, overwrite, overwrite_flag="--dataset.overwrite=true", root_flag="--dataset.root")
+    make_room(root, overwrite, root_flag="--dataset.root")
     for path in stranded:
         shutil.rmtree(path)
 
@@ -127,7 +127,7 @@ def resumable_trials(root: Path, parts: Path, run: dict) -> set[Trial]:
             raise DenseTactError(
                 f"{root} has no meta/{MANIFEST}, so it was not written by this version of `densetact "
                 f"simulate` and which trials it holds is unknown: --resume=true cannot continue it. Choose "
-                f"another --dataset.root, or pass --dataset.overwrite=true instead to replace it."
+                f"another --dataset.root, or pass --overwrite=true instead to replace it."
             )
         _check_same_run(manifest["run"], run, root / "meta" / MANIFEST)
         done |= set(manifest_trials(manifest))

@@ -73,7 +73,7 @@ def read_checkpoint(path: Path, trust_pickle: bool) -> tuple[WrenchEstimatorConf
                 "model, or an optimizer's classes), which loading with weights_only=True refuses. If you trust "
                 "the file, "
                 f"convert it once: `densetact calibrate-wrench --convert={path} --trust_pickle=true "
-                "--output=wrench.safetensors`, and use the converted file."
+                "--output_path=wrench.safetensors`, and use the converted file."
             ) from None
         raise DenseTactError(
             f"{path} is corrupt or not a wrench checkpoint (torch.load: {e}); copy it again or re-save it "
