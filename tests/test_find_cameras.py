@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import glob
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,7 +21,7 @@ from fixtures.contact import UNDEFORMED
 
 from lerobot_densetact.cameras.densetact import camera_densetact
 from lerobot_densetact.cli.find_cameras import main
-from lerobot_densetact.cli.main import usage
+from lerobot_densetact.cli.main import COMMANDS, usage
 from lerobot_densetact.sim.materials import sample_params
 from lerobot_densetact.sim.render import SensorRenderer, dome_geometry
 
@@ -64,6 +67,16 @@ def test_no_camera_is_a_clear_message(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "images").exists()
 
 
+@pytest.mark.skipif(bool(glob.glob("/dev/video*")), reason="this machine has video devices to list")
+def test_the_densetact_command_exits_0_when_it_finds_no_camera(tmp_path):
+    """As typed, through the ``densetact`` console script: finding nothing is an answer, not a failure, so
+    a script that runs it goes on."""
+    command = [str(Path(sys.executable).with_name("densetact")), "find-cameras", f"--output_dir={tmp_path}"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("No cameras found.")
+
+
 def test_densetacts_are_marked_their_frames_saved_and_their_flags_printed(tmp_path, capsys, monkeypatch):
     left = SensorRenderer("left", W, H, sample_params(0), 0).render(UNDEFORMED)
     right = SensorRenderer("right", W, H, sample_params(1), 1).render(UNDEFORMED)
@@ -99,6 +112,6 @@ def test_only_scene_cameras_say_no_densetact_and_give_no_flags(tmp_path, capsys,
 
 def test_usage_lines_up_every_description():
     """The longest name (calibrate-wrench) used to push its description out of the column."""
-    rows = [line for line in usage().splitlines() if line.startswith("  ")]
+    rows = [line for line in usage().splitlines() if line.startswith("  ") and line.split()[0] in COMMANDS]
     starts = {len(line) - len(line[2:].split(maxsplit=1)[1]) for line in rows}
-    assert len(starts) == 1 and {"calibrate-wrench", "find-cameras"} <= {line.split()[0] for line in rows}
+    assert len(starts) == 1 and [line.split()[0] for line in rows] == list(COMMANDS)

@@ -4,14 +4,20 @@ regular (non-editable) install."""
 import json
 import math
 import os
+import shlex
+import signal
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from lerobot.datasets import LeRobotDataset
 
+from lerobot_densetact.cli.main import TRAIN_HINT
+from lerobot_densetact.cli.options import tracking_off_flag
 from lerobot_densetact.constants import FPS, RECORDED_STATE_FEATURES, STATE_FEATURES
 from lerobot_densetact.robots.densetact_gripper.driver import close_port
 
@@ -36,7 +42,13 @@ SHORT_TRIAL = [
 def run(
     command: list[str], tmp_path: Path, stdin: str = "", timeout: int = 240
 ) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"), "HF_HUB_OFFLINE": "1"}
+    # TRACKIO_DIR: where LeRobot 0.7's lerobot-train keeps a run it tracks locally (default: under HF_HOME).
+    env = {
+        **os.environ,
+        "HF_LEROBOT_HOME": str(tmp_path / "hf_lerobot"),
+        "HF_HUB_OFFLINE": "1",
+        "TRACKIO_DIR": str(tmp_path / "trackio"),
+    }
     result = subprocess.run(
         command, input=stdin, capture_output=True, text=True, timeout=timeout, env=env, cwd=tmp_path
     )
@@ -44,11 +56,59 @@ def run(
     return result
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def settled(path: Path, timeout_s: float = 10.0) -> None:
+    """Wait until a file stops growing: the Rerun server writes what it receives as it arrives."""
+    deadline, last = time.monotonic() + timeout_s, None
+    while time.monotonic() < deadline:
+        size = path.stat().st_size if path.exists() else None
+        if size is not None and size == last:
+            return
+        last = size
+        time.sleep(0.5)
+
+
+def rerun_entities(rrd: Path) -> dict[str, int]:
+    """The entity paths in a Rerun recording, with the rows logged to each (``rerun rrd print``)."""
+    out = subprocess.run(
+        [str(BIN / "rerun"), "rrd", "print", str(rrd)], capture_output=True, text=True, check=True
+    ).stdout
+    rows: dict[str, int] = {}
+    for line in out.splitlines():
+        if line.startswith("Chunk(") and " - /" in line:
+            count = int(line.split(" with ", 1)[1].split(" rows", 1)[0])
+            entity = line.split(" - /", 1)[1].split(" - ", 1)[0]
+            rows[entity] = rows.get(entity, 0) + count
+    return rows
+
+
 @pytest.mark.slow
-def test_lerobot_record_writes_one_whole_trial_per_episode(tmp_path):
+def test_lerobot_record_writes_one_whole_trial_per_episode_shown_live_and_replayed(tmp_path):
+    """``lerobot-record --display_data=true`` records a whole trial per episode and shows each frame in
+    Rerun as it records; ``lerobot-dataset-viz`` replays an episode. The two views need LeRobot's ``viz``
+    extra.
+
+    A CI machine has no display, and there the viewer that plain ``--display_data=true`` spawns exits at
+    once (the logged data is dropped). So the live view goes where LeRobot sends it for a headless machine,
+    a Rerun server at ``--display_ip``/``--display_port``: here ``rerun --save``, which writes what it
+    receives to a file, on a free loopback port. ``lerobot-dataset-viz --save 1`` writes its file itself.
+    """
+    port, live = free_port(), tmp_path / "live.rrd"
+    # `rerun` is a Python launcher of the viewer's binary: its own session, so that both stop together
+    server = subprocess.Popen(
+        [str(BIN / "rerun"), "--bind", "127.0.0.1", "--port", str(port), "--save", str(live)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     root = tmp_path / "recorded"
-    run(
-        [
+    try:
+        record = [
             str(BIN / "lerobot-record"),
             "--robot.type=densetact_gripper",
             "--robot.port=sim",
@@ -66,9 +126,15 @@ def test_lerobot_record_writes_one_whole_trial_per_episode(tmp_path):
             f"--dataset.fps={FPS}",
             "--dataset.push_to_hub=false",
             "--play_sounds=false",
-        ],
-        tmp_path,
-    )
+            "--display_data=true",
+            "--display_ip=127.0.0.1",
+            f"--display_port={port}",
+        ]
+        run(record, tmp_path)
+        settled(live)
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=30)
     dataset = LeRobotDataset("local/recorded", root=root)
     assert dataset.fps == FPS and dataset.num_episodes == 2
     assert dataset.meta.features["observation.state"]["names"] == list(RECORDED_STATE_FEATURES)
@@ -88,6 +154,27 @@ def test_lerobot_record_writes_one_whole_trial_per_episode(tmp_path):
         assert trial[:, fx].max() > 1.0
         assert trial[:, left_proximal].max() > trial[0, left_proximal] + 5
     assert dataset.meta.tasks.index.tolist() == ["2 layers of cloth"]
+
+    # every recorded frame was shown live: both sensors' images, the joints and the wrench
+    shown = rerun_entities(live)
+    for entity in ("tactile_left", "tactile_right", "left_proximal.pos", "tactile_left.fx"):
+        assert shown.get(f"observation.{entity}", 0) >= len(dataset), (entity, len(dataset), shown)
+
+    out = tmp_path / "viz"
+    replay = [
+        str(BIN / "lerobot-dataset-viz"),
+        "--repo-id=local/recorded",
+        f"--root={root}",
+        "--episode-index=1",
+        "--save=1",
+        f"--output-dir={out}",
+        "--num-workers=0",
+    ]
+    run(replay, tmp_path)
+    (rrd,) = out.glob("*.rrd")
+    replayed, frames = rerun_entities(rrd), int((episodes == 1).sum())
+    for entity in ("observation.images.tactile_left", "observation.images.tactile_right", "state", "action"):
+        assert replayed.get(entity) == frames, (entity, frames, replayed)
 
 
 @pytest.mark.slow
@@ -196,3 +283,22 @@ def test_plugin_is_discovered_from_a_regular_install(tmp_path):
         "LayerClassifierConfig",
         "DenseTactCameraConfig",
     ]
+
+
+@pytest.mark.slow
+def test_the_training_command_that_densetact_help_prints_trains_as_typed(tmp_path, small_dataset):
+    """``densetact --help``'s ``lerobot-train`` line, on a prepared dataset, with no tracking flag: on LeRobot
+    0.7 the run is tracked with Trackio, which the install brings, and stays local on a machine that is
+    not logged in to the Hub."""
+    hint = shlex.split(TRAIN_HINT)
+    ours = {"--dataset.repo_id": "local/small", "--dataset.root": str(small_dataset)}
+    assert set(ours) <= {arg.split("=", 1)[0] for arg in hint}
+    command = [str(BIN / hint[0])]
+    command += [f"{flag}={ours[flag]}" if (flag := arg.split("=", 1)[0]) in ours else arg for arg in hint[1:]]
+    # a short run, logging every step; the window fits the fixture's 20-frame trials
+    short = ["--policy.n_frames=8", "--steps=2", "--batch_size=4", "--num_workers=0", "--log_freq=1"]
+    run([*command, *short], tmp_path)
+    (model,) = tmp_path.glob("outputs/train/*/*/checkpoints/last/pretrained_model/model.safetensors")
+    assert model.stat().st_size > 0
+    if tracking_off_flag().startswith("--trackio."):  # LeRobot 0.7; 0.6 tracks (with W&B) only when asked
+        assert (tmp_path / "trackio" / "lerobot.db").is_file()  # the run's metrics, in LeRobot's project

@@ -15,6 +15,10 @@ COMMANDS = {
     "find-cameras": "list the cameras, mark the DenseTacts, save a frame of each, print the gripper's flags",
 }
 
+# lerobot-train needs the dataset's repo id as well as its folder; these are `densetact prepare`'s output
+# for a recording `me/cloth` at `data/cloth`. tests/test_lerobot_commands.py runs this very command.
+TRAIN_HINT = "lerobot-train --policy.type=layer_classifier --dataset.repo_id=me/cloth_flow --dataset.root=data/cloth_flow"
+
 
 def usage() -> str:
     lines = ["usage: densetact <command> [--flag=value ...]   (densetact <command> --help for its flags)", ""]
@@ -22,7 +26,8 @@ def usage() -> str:
     lines += [f"  {name:<{width}}  {text}" for name, text in COMMANDS.items()]
     lines += [
         "",
-        "Training is stock LeRobot: lerobot-train --policy.type=layer_classifier --dataset.root=...",
+        "Training is stock LeRobot, on the dataset that `densetact prepare` wrote:",
+        f"  {TRAIN_HINT}",
     ]
     return "\n".join(lines)
 
