@@ -18,20 +18,25 @@ worlds:
 A trial with a change has one sheet pulled out (``World.remove_layer``) at a trial time drawn uniformly
 over the part of the rub the detector watches (from ``ChangeDetector.armed_from_s`` to 1 s before the
 release). Every trial runs the streaming ``ChangeDetector`` (``watch_trial``) frame by frame and keeps, per
-frame, its distance, whether it was armed, and the joints' statistic; a calibration then only rescales the
-distance, so the same trials are scored under any calibration.
+frame, its statistics and whether it was armed; a calibration only sets thresholds on them, so the same
+trials are scored under any calibration.
 
-1. Calibration, on unchanged trials of the ``--calibrate`` worlds with seeds of their own: the frame
-   distance's ratio to its level and the joints' statistic, each the largest reached
-   (``calibrate_threshold``).
+1. Calibration, on unchanged trials of the ``--calibrate`` worlds with seeds of their own: a threshold each
+   for the frame distance's ratio to its level and for the joints' statistic (``calibrate_threshold``: 1
+   false alarm in 200 unchanged trials).
 2. Test, on other seeds, in each ``--test`` world: a hit is a first alarm within 1 s after the removal and
-   none before it; a false alarm is any alarm in a trial without a change. Rates with 95% Wilson intervals,
-   per change (1->0, 2->1, 3->2) and per material, the latency of the hits, and the live loop's achieved
-   rate and longest gap.
+   none before it (less ``NOMINAL_REMOVAL_KNOWN_TO_S`` where the removal's time is not measured); a false
+   alarm is any alarm in a trial without a change. Rates with 95% Wilson
+   intervals, per change (1->0, 2->1, 3->2) and per material, an unchanged trial's largest statistic over
+   the threshold, the latency of the hits, and the live loop's achieved rate and longest gap.
 
-Seeds: the time-based comparison and its tolerance were chosen on live trials with seeds 1000-1007
-(cloth), calibration seeds start at 10000 (lockstep) and 20000 (live), test seeds at 30000 (live) and
-40000 (record). Results in ``results/<out>.{json,md}``.
+``--frames-dir`` saves every trial's streams (frames, joints, times, the removal's time), and ``--replay``
+scores a folder of them under the current detector without running any trial: how the detector's design
+was chosen, on development seeds (``--test-seed-shift 70000 --test-seeds 8``) apart from the calibration's
+and the test's.
+
+Seeds: calibration seeds start at 10000 (lockstep), 20000 (live) and 25000 (record); test seeds at 30000 (live) and 40000
+(record), plus ``--test-seed-shift``. Results in ``results/<out>.{json,md}``.
 """
 
 from __future__ import annotations
@@ -62,8 +67,17 @@ RESULTS = Path(__file__).resolve().parent / "results"
 FPS = 10.0
 WIDTH, HEIGHT = 128, 96  # rendered tactile frames (the frame distance compares them at 64x48)
 WITHIN_S = 1.0
+# How well a removal's time is known on the frames' clock. Lockstep frames are on the trial's own grid, and
+# the live world measures it (the session's clock at the removal, less the first frame's capture time):
+# exactly. Otherwise (a recording; a live trial saved before the live world measured it) the frame times
+# start at the first frame, captured within one camera frame (33 ms at 30 Hz) of the world's start, and the
+# simulator notices the time within 5 ms: an alarm that much before the nominal time is the removal, seen.
+NOMINAL_REMOVAL_KNOWN_TO_S = 0.04
 SENSORS = ("tactile_left", "tactile_right")
-SEED_BASES = {"calibration": {"lockstep": 10_000, "live": 20_000}, "test": {"live": 30_000, "record": 40_000}}
+SEED_BASES = {
+    "calibration": {"lockstep": 10_000, "live": 20_000, "record": 25_000},
+    "test": {"live": 30_000, "record": 40_000},
+}
 PROBE = ChangeDetector([], fps=FPS)
 WATCHED = (PROBE.armed_from_s, PAPER.phase_starts["release"] - WITHIN_S)
 
@@ -116,12 +130,19 @@ def live_trial(material: str, layers: int, seed: int, remove_at_s: float | None)
                 robot.send_action(teleop.get_action())
                 if i:
                     clock += observation[FRAME_INTERVAL_FEATURES["tactile_left"]]
+                else:  # the frames' time zero, on the session's clock
+                    first_capture_s = robot.cameras["tactile_left"].frame_capture_s
                 for s in SENSORS:
                     images[s].append(observation[s])
                 values.append([observation[n] for n in SQUEEZE_CHANNELS])
                 times.append(clock)
                 ticks.append(start)
                 time.sleep(max(0.0, 1.0 / FPS - (time.perf_counter() - start)))
+            removed_at_s = (
+                None
+                if robot.sim.removed_at_clock_s is None
+                else robot.sim.removed_at_clock_s - first_capture_s
+            )
         finally:
             robot.disconnect()
     gaps = np.diff(ticks)
@@ -129,6 +150,7 @@ def live_trial(material: str, layers: int, seed: int, remove_at_s: float | None)
         "images": {s: np.stack(v) for s, v in images.items()},
         "values": np.array(values),
         "times_s": np.array(times),
+        "removed_at_s": removed_at_s,
         "loop": {"rate_hz": float(1 / gaps.mean()), "longest_gap_s": float(gaps.max())},
     }
 
@@ -174,9 +196,15 @@ def record_trial(material: str, layers: int, seed: int, remove_at_s: float | Non
 WORLDS = {"lockstep": lockstep_trial, "live": live_trial, "record": record_trial}
 
 
-def run_trial(job: tuple) -> dict:
+def run_trial(job: tuple) -> dict | None:
+    """One trial's trace, or None where the trial itself failed (a camera starved on a loaded machine):
+    counted and said, not scored."""
     split, world, material, layers, seed, remove_at_s, frames_dir = job
-    streams = WORLDS[world](material, layers, seed, remove_at_s)
+    try:
+        streams = WORLDS[world](material, layers, seed, remove_at_s)
+    except (TimeoutError, ConnectionError, RuntimeError) as e:
+        print(f"{split} {world} {material} {layers} layers seed {seed} failed: {e}", flush=True)
+        return None
     return traced(job, streams)
 
 
@@ -187,17 +215,21 @@ def replayed_trial(path: Path) -> dict:
     removed = float(z["removed_at_s"])
     job = (split, world, material, int(layers), int(seed), None if np.isnan(removed) else removed, None)
     times = z["times_s"]
+    measured = world == "lockstep" or ("removal_measured" in z.files and bool(z["removal_measured"]))
     streams = {
         "images": {s: z[f"image_{s}"] for s in SENSORS},
         "values": z["values"],
         "times_s": None if times.ndim == 0 else times,
         "loop": None,
+        **({"removed_at_s": job[5]} if measured else {}),
     }
     return traced(job, streams)
 
 
 def traced(job: tuple, streams: dict) -> dict:
     split, world, material, layers, seed, remove_at_s, frames_dir = job
+    measured = "removed_at_s" in streams or world == "lockstep"
+    remove_at_s = streams.get("removed_at_s", remove_at_s)  # where the world measured it
     if frames_dir:  # every stream the detector reads, to replay it offline
         name = f"{split}-{world}-{material}-{layers}-{seed}.npz"
         np.savez_compressed(
@@ -206,6 +238,7 @@ def traced(job: tuple, streams: dict) -> dict:
             values=streams["values"],
             times_s=np.array(np.nan) if streams["times_s"] is None else streams["times_s"],
             removed_at_s=np.array(np.nan if remove_at_s is None else remove_at_s),
+            removal_measured=np.array(measured),
         )
     trace = {
         **watch_frames_and_joints(streams["images"], streams["values"], streams["times_s"]),
@@ -218,6 +251,7 @@ def traced(job: tuple, streams: dict) -> dict:
         "layers": layers,
         "seed": seed,
         "removed_at_s": remove_at_s,
+        "removal_known_to_s": 0.0 if measured else NOMINAL_REMOVAL_KNOWN_TO_S,
         **{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in trace.items()},
     }
 
@@ -259,8 +293,9 @@ def score(trials: list[dict], calibration: dict, by: str) -> dict:
             quiet_peaks.append(float(np.nanmax(watched, initial=-np.inf)) / threshold)
             continue
         removed = trial["removed_at_s"]
-        after = (t >= removed) & (t < removed + WITHIN_S)
-        hit = bool(alarm[after].any()) and not bool(alarm[t < removed].any())
+        since = removed - trial["removal_known_to_s"]
+        after = (t >= since) & (t < removed + WITHIN_S)
+        hit = bool(alarm[after].any()) and not bool(alarm[t < since].any())
         hits.setdefault(f"{trial['layers']}->{trial['layers'] - 1}", []).append(hit)
         if hit:
             latency.append(float(t[after][np.argmax(alarm[after])] - removed))
@@ -330,6 +365,7 @@ def main() -> None:
                         jobs.append(
                             ("test", world, material, layers, base + 5_000 + seed, removed, args.frames_dir)
                         )
+    failed = 0
     if args.replay:
         saved = sorted(Path(args.replay).glob("*.npz"))
         print(f"replaying {len(saved)} saved trials on {args.workers} worker(s)...", flush=True)
@@ -338,11 +374,16 @@ def main() -> None:
     else:
         print(f"{len(jobs)} trials on {args.workers} worker(s)...", flush=True)
         with ProcessPoolExecutor(args.workers) as pool:
-            trials = list(pool.map(run_trial, jobs))
+            ran = list(pool.map(run_trial, jobs))
+        trials = [t for t in ran if t is not None]
+        failed = len(ran) - len(trials)
     print(f"ran in {time.time() - t_start:.0f} s", flush=True)
 
     report: dict = {
         "command": " ".join(["bench_change.py", *sys.argv[1:]]),
+        "commit": subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=RESULTS.parent
+        ).stdout.strip(),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",
         "load_average_start": [round(v, 2) for v in load0],
         "within_s": WITHIN_S,
@@ -356,12 +397,16 @@ def main() -> None:
             "bases": SEED_BASES,
             "test_shift": args.test_seed_shift,
         },
+        "failed_trials": failed,
         "calibration": {},
         "test": {},
         "loop": {},
     }
     for material in materials:
         unchanged = [t for t in trials if t["split"] == "calibration" and t["material"] == material]
+        if not unchanged:  # `--calibration-seeds 0 --frames-dir`: trials to score later with `--replay`
+            print(f"{material}: no calibration trials, nothing scored")
+            continue
         calibration = {
             "frame_ratio_threshold": calibrate_threshold(
                 [np.array(t["frame_statistic"], float) for t in unchanged],
@@ -395,7 +440,8 @@ def main() -> None:
     lines = [
         "# Change detection: a sheet pulled out mid-rub, lockstep, live and recorded",
         "",
-        f"Written by `benchmarks/bench_change.py` (`{report['command']}`), {report['seconds']:.0f} s on "
+        f"Written by `benchmarks/bench_change.py` (`{report['command']}`) at commit {report['commit']}, "
+        f"{report['seconds']:.0f} s on "
         f"{report['machine']} (load average {load0[0]:.1f} at the start). The paper's protocol on the "
         f"simulated gripper, frames at {WIDTH}x{HEIGHT}, {FPS:g} Hz. Calibrated on "
         f"{args.calibration_seeds} unchanged trials a class in each of {', '.join(calibrate)}; tested on "
@@ -410,7 +456,7 @@ def main() -> None:
     for material, c in report["calibration"].items():
         lines.append(f"| {material} | {c['frame_ratio_threshold']:.3f} | {c['joint_threshold']:.3f} |")
     lines.append("")
-    for by in ("frames", "joints"):
+    for by in ("frames", "joints") if report["test"] else ():
         what = (
             "tactile images (the default given frames)"
             if by == "frames"

@@ -91,12 +91,14 @@ def make_act(demo: Path, work: Path, detector: Path, steps: int) -> Path:
     return model
 
 
-def rollout(gate: Path, layers: int, seed: int, duration: float, max_attempts: int) -> dict:
+def rollout(
+    gate: Path, layers: int, seed: int, duration: float, max_attempts: int, remove_at_s: float | None = None
+) -> dict:
     cmd = [
         str(BIN / "lerobot-rollout"),
         "--strategy.type=base",
         f"--policy.path={gate}",
-        f"--policy.want_layers={layers}",
+        f"--policy.want_layers={layers if remove_at_s is None else layers - 1}",
         f"--policy.max_attempts={max_attempts}",
         "--robot.type=densetact_gripper",
         "--robot.port=sim",
@@ -109,6 +111,8 @@ def rollout(gate: Path, layers: int, seed: int, duration: float, max_attempts: i
         "--play_sounds=false",
         "--return_to_initial_position=false",
     ]
+    if remove_at_s is not None:
+        cmd.append(f"--robot.sim.remove_layer_at_s={remove_at_s:g}")
     start = time.time()
     log = run(cmd, timeout=duration + 600)
     outcomes = re.findall(r"layer_gate: attempt (\d+): (.*)", log)
@@ -116,9 +120,12 @@ def rollout(gate: Path, layers: int, seed: int, duration: float, max_attempts: i
     handed = next((int(a) for a, text in ends if "handing over" in text), None)
     ticks = [int(t) for t, p in re.findall(r"layer_gate: tick (\d+): (\w[\w ]*)", log) if p == "handover"]
     rate = re.search(r"the loop (?:runs at|achieves) ([\d.]+) Hz", log)
+    changed = re.search(r"layer_gate: attempt 1: the stack changed mid-rub \(([\d.]+) s into the trial", log)
     return {
         "layers": layers,
         "seed": seed,
+        "removed_at_s": remove_at_s,
+        "first_attempt_changed_at_s": float(changed.group(1)) if changed else None,
         "handed_over_at_attempt": handed,
         "handover_tick": ticks[0] if ticks else None,
         "gave_up": "gave up after" in log,
@@ -139,6 +146,13 @@ def main() -> None:
     parser.add_argument("--act_steps", type=int, default=20)
     parser.add_argument("--workers", type=int, default=3)
     parser.add_argument("--out", default="gate")
+    parser.add_argument(
+        "--remove_layer_at_s",
+        type=float,
+        default=None,
+        help="also run each stack of 1-3 sheets with one pulled out this far into the session (its first "
+        "attempt's rub), want_layers the count left: does the gate see the change in that attempt?",
+    )
     args = parser.parse_args()
     from lerobot_densetact.head.layer_gate import LayerGateConfig, save_layer_gate
     from lerobot_densetact.protocol import PAPER
@@ -152,9 +166,17 @@ def main() -> None:
     gate = work / "layer_gate"
     save_layer_gate(LayerGateConfig(device="cpu", wrapped_path=str(act), detector_path=str(detector)), gate)
     duration = args.max_attempts * PAPER.trial_s + 10
-    jobs = [(k, args.seed_base + s) for k in range(4) for s in range(args.seeds)]
+    jobs = [(k, args.seed_base + s, None) for k in range(4) for s in range(args.seeds)]
+    if args.remove_layer_at_s is not None:
+        jobs += [
+            (k, args.seed_base + 1000 + s, args.remove_layer_at_s)
+            for k in (1, 2, 3)
+            for s in range(args.seeds)
+        ]
     with ThreadPoolExecutor(args.workers) as pool:
-        runs = list(pool.map(lambda j: rollout(gate, j[0], j[1], duration, args.max_attempts), jobs))
+        runs = list(pool.map(lambda j: rollout(gate, j[0], j[1], duration, args.max_attempts, j[2]), jobs))
+    removals = [r for r in runs if r["removed_at_s"] is not None]
+    runs = [r for r in runs if r["removed_at_s"] is None]
     report = {
         "command": " ".join(["bench_gate.py", *sys.argv[1:]]),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",
@@ -162,6 +184,7 @@ def main() -> None:
         "detector": str(detector),
         "duration_s": duration,
         "runs": runs,
+        "removals": removals,
         "seconds": round(time.time() - t0, 1),
     }
     lines = [
@@ -192,6 +215,28 @@ def main() -> None:
         )
     lines += ["", "Each run's attempts:", ""]
     lines += [f"- {r['layers']} layers, seed {r['seed']}: " + "; ".join(r["outcomes"]) for r in runs]
+    if removals:
+        seen = [r for r in removals if r["first_attempt_changed_at_s"] is not None]
+        lines += [
+            "",
+            f"## A sheet pulled out {args.remove_layer_at_s:g} s after connecting (the first attempt's rub)",
+            "",
+            f"The first attempt ended with the change seen in {len(seen)} of {len(removals)} runs "
+            "(`want_layers` = the count left). The gate logs the change's time on its own trial clock, which "
+            "starts at its first tick after connecting, so it is no measure of the delay (the live and "
+            "recorded worlds of `bench_change.py` measure that).",
+            "",
+        ]
+        lines += [
+            f"- {r['layers']} -> {r['layers'] - 1}, seed {r['seed']}: "
+            + (
+                f"change seen {r['first_attempt_changed_at_s']:.1f} s into the trial; "
+                if r["first_attempt_changed_at_s"] is not None
+                else "change not seen in the first attempt; "
+            )
+            + "; ".join(r["outcomes"])
+            for r in removals
+        ]
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / f"{args.out}.json").write_text(json.dumps(report, indent=2) + "\n")
     (RESULTS / f"{args.out}.md").write_text("\n".join(lines) + "\n")

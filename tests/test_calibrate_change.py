@@ -52,7 +52,7 @@ def test_the_calibration_is_the_unchanged_frames_and_loads_into_the_detector(
         lam = np.clip(np.sum((x - a) * (b - a)) / np.sum((b - a) ** 2), 0, 1)
         return np.abs(x - (a + lam * (b - a))).mean()
 
-    ratios = []
+    maxima = []
     path = next((layer_recording / "data").glob("*/*.parquet"))
     for episode in range(3):
         grey = {
@@ -68,10 +68,13 @@ def test_the_calibration_is_the_unchanged_frames_and_loads_into_the_detector(
                 for g in grey.values()
             )
         t = np.arange(n) / 10
-        for i in np.flatnonzero((t >= probe.armed_from_s - 1e-9) & (t < probe.armed_until_s)):
-            ratios.append(distance[i] / np.median(distance[i - 20 : i]))
-    assert len(ratios) > 10
-    assert calibration.frame_ratio_threshold == pytest.approx(max(ratios), rel=1e-4)
+        armed = np.flatnonzero((t >= probe.armed_from_s - 1e-9) & (t < probe.armed_until_s))
+        assert len(armed) > 5
+        maxima.append(max(distance[i] / np.median(distance[i - 20 : i]) for i in armed))
+    # Where a Gumbel with the episodes' maxima's mean and variance is passed by 1 trial in 200.
+    beta = np.std(maxima, ddof=1) * np.sqrt(6) / np.pi
+    quantile = np.mean(maxima) - np.euler_gamma * beta - beta * np.log(-np.log(1 - 1 / 200))
+    assert calibration.frame_ratio_threshold == pytest.approx(max(quantile, max(maxima)), rel=1e-4)
 
     detector = LayerDetector.from_pretrained(layer_detector, protocol=protocol, change_calibration=out)
     frame = {s: np.zeros((96, 128, 3), np.uint8) for s in TACTILE_SENSORS}

@@ -239,16 +239,33 @@ def test_the_tactile_frames_see_a_sheet_pulled_out_where_the_joints_barely_move(
         assert trace["frame_statistic"][i] == pytest.approx(d[i] / level)
 
 
-def test_a_threshold_is_the_unchanged_trials_largest_armed_statistic():
+def gumbel_threshold(maxima: np.ndarray, rate: float) -> float:
+    """Where the Gumbel distribution with the maxima's mean and variance is passed by ``rate`` of trials
+    (its quantile function, written out independently of the detector's)."""
+    beta = np.std(maxima, ddof=1) * np.sqrt(6) / np.pi
+    mu = np.mean(maxima) - np.euler_gamma * beta
+    return max(mu - beta * np.log(-np.log(1 - rate)), maxima.max())
+
+
+def test_a_threshold_is_passed_by_one_unchanged_trial_in_200():
     rng = np.random.default_rng(0)
-    statistics = [rng.normal(1.0, 0.2, 100) for _ in range(4)]
+    statistics = [rng.normal(1.0, 0.2, 100) for _ in range(40)]
     statistics[0][60] = np.nan  # undefined where there was no reference
     statistics[1][10] = 9.0  # not armed: not counted
     masks = [np.arange(100) >= 50 for _ in statistics]
-    armed = np.concatenate([s[50:] for s in statistics])
-    assert calibrate_threshold(statistics, masks) == pytest.approx(np.nanmax(armed))
-    with pytest.raises(ValueError, match="No armed frames"):
-        calibrate_threshold(statistics, [np.zeros(100, bool) for _ in statistics])
+    maxima = np.array([np.nanmax(s[50:]) for s in statistics])
+    threshold = calibrate_threshold(statistics, masks)
+    assert threshold == pytest.approx(gumbel_threshold(maxima, 1 / 200))
+    assert threshold > maxima.max()  # 40 trials' largest alone would be passed by 1 new trial in 41
+    # New unchanged trials of the same kind pass it about once in 200 (binomial: under 1 in 50 here).
+    fresh = np.array([rng.normal(1.0, 0.2, 50).max() for _ in range(4000)])
+    assert (fresh > threshold).mean() < 1 / 50
+    # One trial far out sets it: never under what a calibration trial reached.
+    statistics[2][70] = 5.0
+    assert calibrate_threshold(statistics, masks) == pytest.approx(5.0)
+    with pytest.raises(ValueError, match="two or more"):
+        one_frame = [np.arange(100) == 60 if i == 1 else np.zeros(100, bool) for i in range(40)]
+        calibrate_threshold(statistics, one_frame)  # one trial alone has an armed frame
 
 
 def test_the_layer_detector_reports_the_change_and_unsettles(small_checkpoint, trials):

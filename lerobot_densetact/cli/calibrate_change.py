@@ -4,17 +4,18 @@
         --output_path=outputs/change/cloth.json
 
 The change detector (``detector/change.py``) scores each tactile frame's distance from the path the frames
-traced one rub period earlier, as a ratio to its own recent level, against what unchanged trials give. Its built-in calibrations are the simulated sensor's;
-yours differ with the camera, its size, its lighting and the material. Record trials in which the stack
-stays as it is (``lerobot-record`` with the ``densetact_rub`` teleoperator, at the size and rate you will run
-the detector at), then run this: every episode goes through the streaming detector frame by frame, placed
-in time by its recorded frame intervals, exactly as the live detector runs, and the calibration is the
-largest ratio any of them reached (and the joints' largest statistic).
-Load it with ``LayerDetector.from_pretrained(..., change_calibration=path)`` or the gate's
-``--policy.change_calibration=path``.
+traced one rub period earlier, as a ratio to its own recent level, against what unchanged trials give. Its
+built-in calibrations are the simulated sensor's; yours differ with the camera, its size, its lighting and
+the material. Record trials in which the stack stays as it is (``lerobot-record`` with the ``densetact_rub``
+teleoperator, at the size and rate you will run the detector at), then run this: every episode goes
+through the streaming detector frame by frame, placed in time by its recorded frame intervals, exactly as
+the live detector runs, and each threshold is set where 1 unchanged trial in 200 would pass it
+(``calibrate_threshold``). Load it with ``LayerDetector.from_pretrained(..., change_calibration=path)`` or
+the gate's ``--policy.change_calibration=path``.
 
-The frames are read back from the recording's video. Its compression adds a little to every distance,
-and the ratio to the distance's own level takes most of that out.
+Calibrate on the kind of frames the detector will see. The frames here are read back from the recording's
+video, and its compression changes them most where they change fastest, at the rub's mid-stroke
+(docs/change.md): a calibration on video is higher than one on the camera's raw frames.
 """
 
 from __future__ import annotations
@@ -151,8 +152,8 @@ def summary(result: CalibrateChangeResult) -> str:
     ]
     if result.episodes < FEW_TRIALS:
         lines.append(
-            f"Only {result.episodes} episodes: the threshold is the largest score they reached, so fewer than "
-            f"{FEW_TRIALS} trials may leave false alarms the calibration never saw. Record more to be sure."
+            f"Only {result.episodes} episodes: the thresholds come from each episode's largest statistic, and "
+            f"fewer than {FEW_TRIALS} of them set it on too little of the tail. Record more to be sure."
         )
     return "\n".join(lines)
 

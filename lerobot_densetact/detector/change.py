@@ -24,7 +24,7 @@ more than any slip did (live unchanged trials alarmed at the rub's mid-stroke); 
 neighbouring frames holds the phase the present frame is at. The larger of the two sensors' distances is
 then divided by its own median over the previous ``LEVEL_WINDOW_S``: the sensor's noise and lighting set
 the distance's level, which differs between trials and cameras, and a change raises the distance well above
-its level for the whole period after it. The ratio's threshold is the largest that unchanged trials reach
+its level for the whole period after it. The ratio's threshold is calibrated on unchanged trials, for 1 false alarm in 200 of them
 (:func:`calibrate_threshold`, ``densetact calibrate-change`` on a user's own recordings, per material:
 :class:`ChangeCalibration`); the defaults are the simulated sensor's, calibrated on live trials.
 
@@ -84,6 +84,10 @@ PATH_SPAN = 1.0
 LEVEL_WINDOW_S = 2.0
 LEVEL_FRAMES = 5
 DISTANCE_FLOOR = 0.01
+# The share of unchanged trials a calibrated threshold lets raise a false alarm: 60 unchanged trials then
+# expect 0.3 of them (the aim is at most 1 in 60).
+FALSE_ALARM_RATE = 1.0 / 200.0
+EULER_GAMMA = 0.5772156649015329
 # Times that differ by less than a microsecond are the same time (sums of frame intervals round).
 SAME_TIME_S = 1e-6
 # A hole longer than this many frame intervals is a stall of the loop; the frames within STALL_SETTLE_S
@@ -94,8 +98,8 @@ STALL_SETTLE_S = 0.5
 
 @dataclass(frozen=True)
 class ChangeCalibration:
-    """One material's thresholds, from trials without a change (:func:`calibrate_threshold`): the largest
-    that the joints' statistic and the frame distance's ratio to its level reached."""
+    """One material's thresholds, from trials without a change (:func:`calibrate_threshold`): for the
+    joints' statistic and for the frame distance's ratio to its level."""
 
     joint_threshold: float
     frame_ratio_threshold: float
@@ -119,14 +123,14 @@ class ChangeCalibration:
             ) from None
 
 
-# The simulated sensor's, per material, as `benchmarks/bench_change.py --calibrate live` finds them
-# (results/change.md): the largest each statistic reached on 40 live unchanged trials (10 a class, seeds of
-# their own), frames rendered at 128x96. Per material because paper's slips at a reversal differ from
-# period to period. On hardware, calibrate your own (`densetact calibrate-change`): your camera, its size and
-# its lighting are not the simulator's.
+# The simulated sensor's, per material: `benchmarks/bench_change.py --calibrate live` on 40 live unchanged
+# trials a material (10 a class, seeds of their own, frames rendered at 128x96; results/change.md and
+# results/change_paper.md). Per material because paper's slips at a reversal differ from period to period.
+# On hardware, calibrate your own (`densetact calibrate-change`): your camera, its size and its lighting
+# are not the simulator's.
 CALIBRATIONS: dict[str, ChangeCalibration] = {
-    "cloth": ChangeCalibration(joint_threshold=1.0, frame_ratio_threshold=3.0),
-    "paper": ChangeCalibration(joint_threshold=1.72, frame_ratio_threshold=3.0),
+    "cloth": ChangeCalibration(joint_threshold=1.000, frame_ratio_threshold=1.892),
+    "paper": ChangeCalibration(joint_threshold=2.609, frame_ratio_threshold=4.326),
 }
 
 
@@ -171,15 +175,36 @@ def path_distance(x: np.ndarray, path: list[np.ndarray]) -> float:
     return min(segment_distance(x, a, b) for a, b in zip(path[:-1], path[1:], strict=True))
 
 
-def calibrate_threshold(statistics: list[np.ndarray], armed: list[np.ndarray]) -> float:
-    """A threshold from unchanged trials: the largest statistic any armed frame reached. ``statistics``: one
-    (T,) array per trial (:attr:`ChangeDetector.frame_statistic` or :attr:`ChangeDetector.statistic`,
-    frame by frame, as :func:`watch_trial` returns them); ``armed``: the matching boolean masks."""
-    reached = np.concatenate([s[a] for s, a in zip(statistics, armed, strict=True)])
-    reached = reached[np.isfinite(reached)]
-    if reached.size == 0:
-        raise ValueError("No armed frames to calibrate on: give whole trials that reach the rub's end.")
-    return float(reached.max())
+def calibrate_threshold(
+    statistics: list[np.ndarray], armed: list[np.ndarray], false_alarm_rate: float = FALSE_ALARM_RATE
+) -> float:
+    """A threshold from unchanged trials that ``false_alarm_rate`` of new unchanged trials would pass.
+
+    A trial raises a false alarm when its largest armed statistic passes the threshold, so the threshold
+    is a quantile of the trials' largest statistics. The largest of N trials alone is passed by about one
+    new trial in N + 1 (1 in 41 for 40 calibration trials: 1.5 false alarms in 60); so the trials' maxima
+    get the extreme-value (Gumbel) distribution that maxima of many frames follow, fitted by its moments,
+    and the threshold is where it is passed by ``false_alarm_rate`` of trials, and never under the largest
+    any calibration trial reached.
+
+    ``statistics``: one (T,) array per trial (:attr:`ChangeDetector.frame_statistic` or
+    :attr:`ChangeDetector.statistic`, frame by frame, as :func:`watch_trial` returns them); ``armed``: the
+    matching boolean masks."""
+    maxima = []
+    for s, a in zip(statistics, armed, strict=True):
+        reached = s[a & np.isfinite(s)]
+        if reached.size:
+            maxima.append(float(reached.max()))
+    if len(maxima) < 2:
+        raise ValueError(
+            f"{len(maxima)} trial(s) with armed frames to calibrate on, and it takes two or more: give whole "
+            "trials that reach the rub's end."
+        )
+    maxima = np.array(maxima)
+    scale = maxima.std(ddof=1) * math.sqrt(6.0) / math.pi
+    location = maxima.mean() - EULER_GAMMA * scale
+    quantile = location - scale * math.log(-math.log(1.0 - false_alarm_rate))
+    return float(max(quantile, maxima.max()))
 
 
 @dataclass(frozen=True)

@@ -81,6 +81,8 @@ class SimSession:
         self.struck: str | None = None
         # A sheet pulled out this far into every trial, and whether it has been in this one.
         self.remove_layer_at_s, self.removed = remove_layer_at_s, False
+        # When it was, on the session's clock (the cameras' capture times are on it too).
+        self.removed_at_clock_s: float | None = None
         self.world = World(material, layers, seed, width=width, height=height, physics_hz=physics_hz)
         self._prepare_removal()
         self.bus = VirtualDynamixelBus(self.world.motors, before_access=self.sync, lock=self.lock)
@@ -135,6 +137,7 @@ class SimSession:
             ):
                 self.world.remove_layer()
                 self.removed = True
+                self.removed_at_clock_s = self._world_t0 + self.world.time_s
             if (
                 self.fault is not None
                 and self.struck is None
@@ -188,7 +191,7 @@ class SimSession:
                 session_position=session_position,
             )
             self._world_t0 = self.now()
-            self.removed = False
+            self.removed, self.removed_at_clock_s = False, None
             self._prepare_removal()
             for device, before, after in zip(self.bus.devices, old.motors, self.world.motors, strict=True):
                 for name in _COPIED_SETTINGS:
@@ -199,7 +202,7 @@ class SimSession:
     def schedule_removal(self, at_s: float) -> None:
         """Pull one sheet out of the stack once the world's clock reaches ``at_s``."""
         with self.lock:
-            self.remove_layer_at_s, self.removed = at_s, False
+            self.remove_layer_at_s, self.removed, self.removed_at_clock_s = at_s, False, None
             self._prepare_removal()
 
     def _prepare_removal(self) -> None:
