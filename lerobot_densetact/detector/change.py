@@ -9,8 +9,8 @@ So both inputs are compared with themselves one period earlier.
 a user's own loop, hardware) does not deliver frames on a perfect grid: the cameras' frames are stamped on
 their own clock, a busy loop is late, a 30 Hz loop delivers three frames a rub step. Each frame is placed
 at its own time since the trial's first frame (the cameras' capture times where the observation carries
-them, else the caller's clock, else the frame count over ``fps``), and compared with the frames within
-``MATCH_TOLERANCE`` frame intervals of one period before it. A hole in the frames longer than
+them, else the caller's clock, else the frame count over ``fps``), and compared with the frames near one
+period before it (below). A hole in the frames longer than
 ``STALL_INTERVALS`` intervals is a stall of the loop: the rub's commanded motion stalled with it, so
 neither the frames just after it nor those a period later (whose reference it spoiled) are judged.
 
@@ -24,15 +24,15 @@ more than any slip did (live unchanged trials alarmed at the rub's mid-stroke); 
 neighbouring frames holds the phase the present frame is at. The larger of the two sensors' distances is
 then divided by its own median over the previous ``LEVEL_WINDOW_S``: the sensor's noise and lighting set
 the distance's level, which differs between trials and cameras, and a change raises the distance well above
-its level for the whole period after it. The ratio's threshold is calibrated on unchanged trials, for 1 false alarm in 200 of them
+its level. The ratio's threshold is calibrated on unchanged trials for 1 false alarm in 200 of them
 (:func:`calibrate_threshold`, ``densetact calibrate-change`` on a user's own recordings, per material:
 :class:`ChangeCalibration`); the defaults are the simulated sensor's, calibrated on live trials.
 
 **Joints** (without frames, e.g. state vectors from a prepared dataset): the proximal joints' positions,
-how far the fingers have closed on the stack. Each residual against one period earlier is scored against
-its own spread over the last second, in the channel's own units of noise, with a floor of its quantum (an
-encoder tick), and the largest over the channels is compared with a threshold calibrated on unchanged
-trials. Self-normalising matters here: a thick stack's residuals are several times a single sheet's. The
+how far the fingers have closed on the stack. Each residual against the frame nearest one period earlier
+(within ``MATCH_TOLERANCE`` frame intervals) is scored against its own spread over the last second, in the
+channel's own units of noise, with a floor of its quantum (an encoder tick), and the largest over the
+channels is compared with a threshold calibrated on unchanged trials. Self-normalising matters here: a thick stack's residuals are several times a single sheet's. The
 current sits at its 350 mA limit for much of the grasp, and the distal joints and the shear carry the rub
 itself, whose slips at a reversal differ from period to period, so neither is watched. The changes the
 joints miss moved the proximal joints by 1 or 2 encoder ticks (0.09 to 0.18 degrees) against the period
