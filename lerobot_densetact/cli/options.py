@@ -60,7 +60,8 @@ def tracking_off_flag() -> str:
     """The ``lerobot-train`` flag that keeps a run off experiment tracking, on the installed LeRobot.
 
     0.6 logs to Weights & Biases only when asked (``--wandb.enable``). 0.7 logs to Trackio unless told not
-    to, and needs ``lerobot[training]`` for it, which a plugin install does not bring.
+    to: locally when logged out of the Hub, and to a private Space ``<user>/lerobot-trackio`` when logged in,
+    which a demo run should not create.
     """
     from lerobot.configs.train import TrainPipelineConfig
 
