@@ -10,9 +10,9 @@ a user's own loop, hardware) does not deliver frames on a perfect grid: the came
 their own clock, a busy loop is late, a 30 Hz loop delivers three frames a rub step. Each frame is placed
 at its own time since the trial's first frame (the cameras' capture times where the observation carries
 them, else the caller's clock, else the frame count over ``fps``), and compared with the frames near one
-period before it (below). A hole in the frames longer than
-``STALL_INTERVALS`` intervals is a stall of the loop: the rub's commanded motion stalled with it, so
-neither the frames just after it nor those a period later (whose reference it spoiled) are judged.
+period before it (below). A hole in the frames longer than ``STALL_INTERVALS`` intervals is a stall of the
+loop: the rub's commanded motion stalled with it, so neither the frames just after it nor those a period
+later (whose reference it spoiled) are judged.
 
 **Frames** (the default, whenever the detector is given them). The frame distance is the mean absolute
 difference of 64x48 grey frames from the path the sensor traced one period earlier: the straight segments
@@ -32,9 +32,10 @@ its level. The ratio's threshold is calibrated on unchanged trials for 1 false a
 how far the fingers have closed on the stack. Each residual against the frame nearest one period earlier
 (within ``MATCH_TOLERANCE`` frame intervals) is scored against its own spread over the last second, in the
 channel's own units of noise, with a floor of its quantum (an encoder tick), and the largest over the
-channels is compared with a threshold calibrated on unchanged trials. Self-normalising matters here: a thick stack's residuals are several times a single sheet's. The
-current sits at its 350 mA limit for much of the grasp, and the distal joints and the shear carry the rub
-itself, whose slips at a reversal differ from period to period, so neither is watched. The changes the
+channels is compared with a threshold calibrated on unchanged trials. Self-normalising matters here: a
+thick stack's residuals are several times a single sheet's. The current sits at its 350 mA limit for much
+of the grasp, and the distal joints and the shear carry the rub itself, whose slips at a reversal differ
+from period to period, so neither is watched. The changes the
 joints miss moved the proximal joints by 1 or 2 encoder ticks (0.09 to 0.18 degrees) against the period
 before: the XL330's resolution is the limit there.
 
