@@ -47,6 +47,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import cv2
+import detector_side_by_side as side_by_side
 import numpy as np
 import torch
 from common import RESULTS, provenance, save, written_by
@@ -545,7 +546,22 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--cnn-probe", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--markdown-only", action="store_true", help="rewrite detector.md from detector.json")
+    ap.add_argument(
+        "--baseline",
+        default=None,
+        metavar="REF",
+        help="instead: this tree's live detector beside commit REF's, side by side (detector_side_by_side.py)",
+    )
+    ap.add_argument("--rounds", type=int, default=3, help="with --baseline: turns each detector takes")
+    ap.add_argument("--child", nargs=3, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.child:
+        config, observations_path, warmup = args.child
+        print(json.dumps(side_by_side.child(json.loads(config), observations_path, int(warmup))))
+        return
+    if args.baseline:
+        compare_with(args)
+        return
     if args.markdown_only:
         res = json.loads((args.out / "detector.json").read_text())
         res["commands"].append(provenance())
@@ -667,6 +683,49 @@ def main() -> None:
     out = dict(res, groups={f"{w}, {t} thread(s)": g for (w, t), g in groups.items()})
     save(args.out / "detector", to_markdown(out), out, default=float)
     print(f"wrote {args.out / 'detector.json'} and {args.out / 'detector.md'}")
+
+
+def compare_with(args: argparse.Namespace) -> None:
+    """``--baseline REF``: the live configurations of this tree and of REF side by side, in one run."""
+    t_all = time.perf_counter()
+    load_start = [round(x, 2) for x in os.getloadavg()]
+    print(f"load average {load_start}; simulating a trial at {WIDTH}x{HEIGHT} ...", flush=True)
+    obs, frames = observations(10_000)
+    res = side_by_side.compare(obs, (TACTILE_LEFT, TACTILE_RIGHT), args.baseline, args.rounds, args.warmup)
+    frames.pop("phases")
+    res.update(
+        commands=[provenance()],
+        machine=f"{platform.processor() or platform.machine()} ({_cpu_model()}), {os.cpu_count()} cores, "
+        f"torch {torch.__version__}, OpenCV {cv2.__version__}",
+        load_start=load_start,
+        load_end=[round(x, 2) for x in os.getloadavg()],
+        frames=frames,
+        wall_s=time.perf_counter() - t_all,
+    )
+    md = "\n".join(
+        [
+            "# The live detector beside its baseline, side by side",
+            "",
+            *written_by(res["commands"]),
+            "",
+            f"Machine: {res['machine']}. Load average (1, 5, 15 min) at start {res['load_start']}, at end "
+            f"{res['load_end']}. The run took {res['wall_s']:.0f} s.",
+            "",
+            f"What was timed: `LayerDetector.update(observation)`, end to end, on {frames['source']}, every frame "
+            f"after the first {res['warmup']}; the observation as `DenseTactGripper.get_observation()` returns "
+            "it. Untrained weights (the cost does not depend on them), torch and OpenCV on one thread each. Each "
+            "(tree, configuration) ran in a process of its own with `PYTHONPATH` at its tree, the processes in "
+            f"turns, {res['rounds']} rounds; the frames of all rounds are pooled. The paper's window is full "
+            "from frame 200 on: its 'full window' column is those frames alone. Goal: 30 Hz (1000 / mean ms) "
+            "and p99 under 33 ms.",
+            "",
+            side_by_side.to_markdown(res),
+        ]
+    )
+    out = args.out / "detector_side_by_side"
+    save(out, md, res, default=float)
+    print(md)
+    print(f"wrote {out}.json and {out}.md")
 
 
 def _names(rows: list[dict], key: str) -> str:

@@ -99,6 +99,40 @@ def test_the_batched_replay_of_a_model_attending_over_the_batch_is_the_streamed_
     np.testing.assert_allclose(batched, np.stack(streamed), atol=1e-5)
 
 
+@pytest.mark.parametrize("attention", ["time", "batch"])
+def test_a_head_spread_over_frames_gives_the_whole_heads_estimate_of_its_window(
+    policy_and_pre, episode, attention
+):
+    """With ``head_every=k`` each frame runs a share of the encoder's layers; what it publishes is the
+    estimate the whole head gives on the window it started from, bit for bit, and it says that window's
+    age."""
+    import dataclasses
+
+    from lerobot_densetact.policies.layer_classifier import LayerClassifierPolicy
+
+    policy, pre = policy_and_pre
+    model = LayerClassifierPolicy(dataclasses.replace(policy.config, attention_over=attention)).eval()
+    model.load_state_dict(policy.state_dict())
+    length = len(episode[OBS_STATE])
+    whole = LayerDetector(model, pre)
+    every_frame = [whole.update_flow(_flows(episode, t), episode[OBS_STATE][t]) for t in range(length)]
+    assert {e.age for e in every_frame} == {0}
+    for k in (2, 3, 5):
+        spread = LayerDetector(model, pre, head_every=k)
+        ages = []
+        for t in range(length):
+            estimate = spread.update_flow(_flows(episode, t), episode[OBS_STATE][t])
+            assert estimate.frames == t + 1
+            window_end = estimate.frames - estimate.age
+            np.testing.assert_array_equal(estimate.probabilities, every_frame[window_end - 1].probabilities)
+            assert estimate.seen == every_frame[window_end - 1].seen
+            ages.append(estimate.age)
+        assert ages[0] == 0  # the first frame's estimate is never late
+        assert max(ages) == 2 * k - 2 and min(ages[k + 1 :]) == k - 1, ages
+    with pytest.raises(DenseTactError, match="head_every must be a whole number of frames"):
+        LayerDetector(model, pre, head_every=0)
+
+
 def test_evaluate_scores_what_the_detector_holds_when_the_trial_ends(policy_and_pre, episode):
     """`densetact evaluate`'s default window is the detector's answer at the trial's last frame; `first` is
     its answer once the first window is full."""

@@ -4,7 +4,14 @@ A trial starts at :meth:`LayerDetector.reset`. Each :meth:`~LayerDetector.update
 each sensor once (from the previous frame, which the detector keeps), turns the frame into the model's
 per-frame token once (one CNN pass per sensor, the wrench and joint MLPs) and keeps it in a ring buffer;
 then the transformer head runs on the current window. So the cost per frame is one flow pair and one CNN
-pass per sensor plus one head pass, whatever the window's length.
+pass per sensor plus one head pass.
+
+**The head every k frames.** The head's pass grows with the window: on one CPU thread, about 5 ms for the
+demo's 25 frames and 15 ms for the paper's 200 (``benchmarks/results/detector.md``), which with the flow
+and the token passes leaves a 30 Hz loop no margin. With ``head_every=k`` a window's head is spread over k
+frames, whole encoder layers a frame (``embed_window_in_stages``): a new window starts as the last one
+finishes, so an estimate is ready every k frames and equals the one the whole head gives on its window.
+``LayerEstimate.age`` says how many frames old that window is (k - 1 to 2k - 2); with k = 1 it is 0.
 
 The window is the one the classifier was trained and evaluated on: ``n_frames`` frames ``frame_stride``
 apart, starting at the trial's frame 0 while the trial is younger than a window (frames not seen yet are
@@ -79,6 +86,7 @@ class LayerEstimate:
     changed: bool = False  # the stack changed mid-rub (a sheet pulled out): the count is the old stack's
     changed_at: int | None = None  # the frame (since reset) at which the change was seen
     time_s: float | None = None  # the latest frame's time since the trial's first, where times are known
+    age: int = 0  # frames since the window that ``probabilities`` describe ended (see ``head_every``)
 
 
 @dataclass(frozen=True)
@@ -112,10 +120,18 @@ class LayerDetector:
         fps: float = 10.0,
         material: str = "cloth",
         change_calibration: ChangeCalibration | None = None,
+        head_every: int = 1,
     ):
         """``protocol`` and ``fps``: the trial the gripper runs (the rub teleoperator's), which places the
         rub in time for the change detector; ``material``: what it grasps, whose built-in calibration the
-        change detector uses unless given ``change_calibration`` (``densetact calibrate-change``)."""
+        change detector uses unless given ``change_calibration`` (``densetact calibrate-change``).
+        ``head_every``: frames a window's head is spread over (module docstring); 1 runs it whole on every
+        frame."""
+        if not (isinstance(head_every, int) and head_every >= 1):
+            raise DenseTactError(
+                f"head_every must be a whole number of frames, 1 or more, got {head_every!r}."
+            )
+        self.head_every = head_every
         self.policy = policy.eval()
         self.preprocessor = preprocessor
         self.config = policy.config
@@ -158,11 +174,13 @@ class LayerDetector:
         material: str = "cloth",
         protocol: TrialProtocol = PAPER,
         change_calibration: str | Path | ChangeCalibration | None = None,
+        head_every: int = 1,
     ) -> LayerDetector:
         """A detector from a layer_classifier checkpoint folder (``.../pretrained_model``) or Hub model repo id
         (``owner/name[@revision]``), with the settling threshold that ``densetact evaluate`` calibrated beside
         it, if any. ``protocol``: the trial the
-        gripper runs; ``change_calibration``: a file from ``densetact calibrate-change`` (or the object).
+        gripper runs; ``change_calibration``: a file from ``densetact calibrate-change`` (or the object);
+        ``head_every``: see :class:`LayerDetector`.
 
         ``torch_threads`` sets torch's thread count for the whole process (None leaves it): the model's
         passes on one frame are too small to share, and on a busy 2-core machine torch's default threads
@@ -187,6 +205,7 @@ class LayerDetector:
             protocol=protocol,
             material=material,
             change_calibration=change_calibration,
+            head_every=head_every,
         )
 
     # ---- state ---------------------------------------------------------------------------------------
@@ -200,6 +219,8 @@ class LayerDetector:
         self._clock_s = 0.0  # the cameras' clock, summed from the observations' frame intervals
         self._skipped_intervals: dict[str, float] = {}
         self._estimate_now: LayerEstimate | None = None
+        self._head: tuple | None = None  # the head under way: its stages and the frames its window ends at
+        self._published: tuple[np.ndarray, int] | None = None  # the latest finished head's output
         self._last_images: dict[str, np.ndarray] = {}
         self._last_flows: dict[str, np.ndarray] = {}
         for computer in self._flow.values():
@@ -427,23 +448,35 @@ class LayerDetector:
 
     @torch.no_grad()
     def _estimate(self) -> LayerEstimate:
+        """This frame's estimate: the current window's, or with ``head_every`` > 1 the latest window whose
+        head has finished (its age in frames said), one step of the next window's head run meanwhile."""
         cfg = self.config
-        n, stride, span = cfg.n_frames, cfg.frame_stride, cfg.window_span
-        tokens = list(self._tokens)
-        # The trial's first window as far as it is seen, then the latest full window.
-        picked = tokens[::stride] if self._frames <= span else tokens[-span::stride]
-        x = torch.zeros(1, n, tokens[0].shape[-1], dtype=tokens[0].dtype, device=tokens[0].device)
-        x[0, : len(picked)] = torch.stack(picked)
-        valid = torch.zeros(1, n, dtype=torch.bool, device=x.device)
-        valid[0, : len(picked)] = True
-        model = self.policy.model
-        probs = torch.softmax(model.head(model.embed_tokens(x, valid)), dim=-1)[0].cpu().numpy()
+        span = cfg.window_span
+        if (
+            self._head is None
+        ):  # a window's head starts: the trial's first window as far as seen, or the latest
+            tokens = list(self._tokens)
+            picked = (
+                tokens[:: cfg.frame_stride] if self._frames <= span else tokens[-span :: cfg.frame_stride]
+            )
+            # Only the frames seen: attention and the mean over them are those of the padded window with its
+            # padding masked, and no mask is needed.
+            x = torch.stack(picked).unsqueeze(0)
+            stages = 1 if self._published is None else self.head_every
+            self._head = (self.policy.model.embed_window_in_stages(x, stages), self._frames)
+        stages, started_at = self._head
+        latent = next(stages)
+        if latent is not None:
+            self._head = None
+            probs = torch.softmax(self.policy.model.head(latent), dim=-1)[0].cpu().numpy()
+            self._published = (probs.astype(np.float32), started_at)
+        probs, window_end = self._published
         layers = int(probs.argmax())
-        seen = min(1.0, self._frames / span)
+        seen = min(1.0, window_end / span)
         confidence = float(probs[layers])
         change = self.change_detector.change if self.change_detector is not None else None
         return LayerEstimate(
-            probabilities=probs.astype(np.float32),
+            probabilities=probs,
             layers=layers,
             confidence=confidence,
             seen=seen,
@@ -453,4 +486,5 @@ class LayerDetector:
             changed=change is not None,
             changed_at=None if change is None else change.frame,
             time_s=None if self.change_detector is None else self.change_detector.time_s,
+            age=self._frames - window_end,
         )

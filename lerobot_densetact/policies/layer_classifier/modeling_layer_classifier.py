@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -322,7 +323,9 @@ class LayerClassifierModel(nn.Module):
         if self.config.head == "transformer":
             x = x + self.pos_embed[:, : x.shape[1]]
             if self.config.attention_over == "time":
-                x = self.encoder(x, src_key_padding_mask=~valid)
+                # A mask that masks nothing changes no value, but costs the encoder a slower path (a fifth
+                # of the 200-frame window's time on one CPU thread, benchmarks/bench_detector.py).
+                x = self.encoder(x, src_key_padding_mask=None if bool(valid.all()) else ~valid)
             else:
                 # The sequence is the batch: at frame t, window b attends to the windows valid at t. A frame
                 # that no window has is left unmasked (a fully masked row is NaN); its output is computed
@@ -332,6 +335,30 @@ class LayerClassifierModel(nn.Module):
                 x = self.encoder(x, src_key_padding_mask=mask if mask.any() else None)
         w = valid.unsqueeze(-1).to(x.dtype)
         return (x * w).sum(dim=1) / w.sum(dim=1).clamp(min=1.0)
+
+    def embed_window_in_stages(self, x: Tensor, stages: int) -> Iterator[Tensor | None]:
+        """The latent of one window whose frames are all valid (1, T, token_dim), as :meth:`embed_tokens`
+        computes it, in ``stages`` steps of about equal cost: a generator that yields None after each step
+        but the last and the latent (1, embed_dim) after it.
+
+        The streaming detector spreads the paper's 200-frame window over several frames this way, so that no
+        frame waits for the whole encoder. Each step runs whole encoder layers, in order, on the same
+        tensors as one pass would, so the latent equals :meth:`embed_tokens`'s."""
+        if stages < 1:
+            raise ValueError(f"stages must be 1 or more, got {stages}.")
+        layers = list(self.encoder.layers) if self.config.head == "transformer" else []
+        bounds = [round(i * len(layers) / stages) for i in range(stages + 1)]
+        x = self.proj(x)
+        if self.config.head == "transformer":
+            x = x + self.pos_embed[:, : x.shape[1]]
+        for i in range(stages):
+            for layer in layers[bounds[i] : bounds[i + 1]]:
+                x = layer(x)
+            if i < stages - 1:
+                yield None
+        if layers and self.encoder.norm is not None:
+            x = self.encoder.norm(x)
+        yield x.sum(dim=1) / x.shape[1]
 
     def forward(self, batch: dict[str, Tensor], latent: bool = False) -> Tensor:
         """The logits (B, 4), or with ``latent`` the window's latent (B, embed_dim).
