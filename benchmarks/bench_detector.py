@@ -716,8 +716,9 @@ def compare_with(args: argparse.Namespace) -> None:
             "it. Untrained weights (the cost does not depend on them), torch and OpenCV on one thread each. Each "
             "(tree, configuration) ran in a process of its own with `PYTHONPATH` at its tree, the processes in "
             f"turns, {res['rounds']} rounds; the frames of all rounds are pooled. The paper's window is full "
-            "from frame 200 on: its 'full window' column is those frames alone. Goal: 30 Hz (1000 / mean ms) "
-            "and p99 under 33 ms.",
+            "from frame 200 on: its 'full window' column is those frames alone. RSS: the process's, the trial's "
+            "255 pairs of 1024x768 frames (1.2 GB) included; what streaming adds is peak less before. Goal: 30 Hz (1000 / mean ms) and p99 "
+            "under 33 ms.",
             "",
             side_by_side.to_markdown(res),
         ]

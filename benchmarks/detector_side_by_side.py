@@ -62,6 +62,7 @@ def child(config: dict, observations_path: str, warmup: int) -> dict:
             raise SystemExit("this tree's LayerDetector has no head_every")
         kwargs["head_every"] = config["head_every"]
     detector = LayerDetector(policy, pre, **kwargs)
+    before = _rss_mb("VmRSS")
     ms, probabilities, ages = [], [], []
     for o in obs:
         t = time.perf_counter()
@@ -70,11 +71,20 @@ def child(config: dict, observations_path: str, warmup: int) -> dict:
         probabilities.append(estimate.probabilities.tolist())
         ages.append(getattr(estimate, "age", 0))
     return {
+        "rss_mb": {"before_streaming": before, "peak": _rss_mb("VmHWM")},
         "ms": ms[warmup:],
         "probabilities": probabilities,
         "ages": ages[warmup:],
         "full_window_from": policy.config.window_span,
     }
+
+
+def _rss_mb(field: str) -> float:
+    """This process's resident memory (``VmRSS``) or its peak so far (``VmHWM``), in MB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
 
 
 def save_observations(obs: list[dict], path: Path, tactile: tuple[str, str]) -> None:
@@ -152,6 +162,13 @@ def compare(obs: list[dict], tactile: tuple[str, str], ref: str, rounds: int, wa
         row = {"tree": tree, "configuration": name, **summarise(ms)}
         row["full_window"] = summarise(full) if full.size else None
         row["age_frames"] = {"min": int(ages.min()), "max": int(ages.max())}
+        row["rss_mb"] = {
+            "before_streaming": max(p["rss_mb"]["before_streaming"] for p in parts),
+            "peak": max(p["rss_mb"]["peak"] for p in parts),
+            "growth_while_streaming": max(
+                p["rss_mb"]["peak"] - p["rss_mb"]["before_streaming"] for p in parts
+            ),
+        }
         row["meets_goal"] = bool(row["fps"] >= 30.0 and row["p99_ms"] < 33.0)
         rows.append(row)
     checks = {}
@@ -181,8 +198,8 @@ def compare(obs: list[dict], tactile: tuple[str, str], ref: str, rounds: int, wa
 def to_markdown(res: dict) -> str:
     lines = [
         "| configuration | tree | frames | fps | mean ms | p50 ms | p99 ms | max ms | full window: p50 / p99 ms "
-        "| estimate's age (frames) | 30 Hz, p99 < 33 ms |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| estimate's age (frames) | RSS MB: before streaming / peak | 30 Hz, p99 < 33 ms |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(res["rows"], key=lambda r: (r["configuration"], r["tree"])):
         full = r["full_window"]
@@ -191,7 +208,7 @@ def to_markdown(res: dict) -> str:
             f"| {r['configuration']} | {r['tree']} | {r['frames']} | {r['fps']:.1f} | {r['mean_ms']:.1f} | "
             f"{r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['max_ms']:.1f} | "
             + (f"{full['p50_ms']:.1f} / {full['p99_ms']:.1f}" if full else "-")
-            + f" | {age['min']}-{age['max']} | {'yes' if r['meets_goal'] else 'no'} |"
+            + f" | {age['min']}-{age['max']} | {r['rss_mb']['before_streaming']:.0f} / {r['rss_mb']['peak']:.0f} | {'yes' if r['meets_goal'] else 'no'} |"
         )
     lines += ["", "Checks (estimates, frame by frame):", ""]
     lines += [f"- {k}: {v:.2e}" for k, v in res["checks"].items()]
