@@ -78,6 +78,13 @@ WITHIN_S = 1.0
 # start at the first frame, captured within one camera frame (33 ms at 30 Hz) of the world's start, and the
 # simulator notices the time within 5 ms: an alarm that much before the nominal time is the removal, seen.
 NOMINAL_REMOVAL_KNOWN_TO_S = 0.04
+# What each table scores: the detector's two inputs apart, and an alarm of either (a fusion not shipped,
+# measured so that its trade is on record: docs/change.md).
+INPUTS = {
+    "frames": "tactile images (the default given frames)",
+    "joints": "proximal positions (without frames)",
+    "either": "either input (an alarm of the images or of the joints, each past its own threshold)",
+}
 SENSORS = ("tactile_left", "tactile_right")
 SEED_BASES = {
     "calibration": {"lockstep": 10_000, "live": 20_000, "record": 25_000},
@@ -280,7 +287,10 @@ def fmt(r: dict) -> str:
 
 
 def alarms(trial: dict, calibration: dict, by: str) -> np.ndarray:
-    """Where the streaming detector with this calibration would alarm (its latch is the first of them)."""
+    """Where the streaming detector with this calibration would alarm (its latch is the first of them);
+    ``by`` "either": where the images or the joints would, each past its own threshold."""
+    if by == "either":
+        return alarms(trial, calibration, "frames") | alarms(trial, calibration, "joints")
     if by == "frames":
         score = np.nan_to_num(np.array(trial["frame_statistic"], float), nan=-np.inf)
         return np.array(trial["armed"]) & (score > calibration["frame_ratio_threshold"])
@@ -288,23 +298,29 @@ def alarms(trial: dict, calibration: dict, by: str) -> np.ndarray:
     return np.array(trial["joint_armed"]) & (stat > calibration["joint_threshold"])
 
 
+def quiet_peak(trial: dict, calibration: dict, by: str) -> float:
+    """An unchanged trial's largest armed statistic over its threshold (of either input, the larger)."""
+    if by == "either":
+        return max(quiet_peak(trial, calibration, "frames"), quiet_peak(trial, calibration, "joints"))
+    key, armed, threshold = (
+        ("frame_statistic", "armed", calibration["frame_ratio_threshold"])
+        if by == "frames"
+        else ("joint_statistic", "joint_armed", calibration["joint_threshold"])
+    )
+    watched = np.array(trial[key], float)[np.array(trial[armed])]
+    return float(np.nanmax(watched, initial=-np.inf)) / threshold
+
+
 def score(trials: list[dict], calibration: dict, by: str) -> dict:
     hits: dict[str, list[bool]] = {}
     latency: list[float] = []
     false_alarms: list[bool] = []
     quiet_peaks: list[float] = []  # an unchanged trial's largest armed statistic, over the threshold
-    key, threshold = (
-        ("frame_statistic", calibration["frame_ratio_threshold"])
-        if by == "frames"
-        else ("joint_statistic", calibration["joint_threshold"])
-    )
     for trial in trials:
         alarm, t = alarms(trial, calibration, by), np.array(trial["time_s"])
         if trial["removed_at_s"] is None:
             false_alarms.append(bool(alarm.any()))
-            armed = np.array(trial["armed" if by == "frames" else "joint_armed"])
-            watched = np.array(trial[key], float)[armed]
-            quiet_peaks.append(float(np.nanmax(watched, initial=-np.inf)) / threshold)
+            quiet_peaks.append(quiet_peak(trial, calibration, by))
             continue
         removed = trial["removed_at_s"]
         since = removed - trial["removal_known_to_s"]
@@ -442,7 +458,7 @@ def main() -> None:
                 if t["split"] == "test" and t["material"] == material and t["world"] == world
             ]
             report["test"][f"{material}/{world}"] = {
-                by: score(own, calibration, by) for by in ("frames", "joints")
+                by: score(own, calibration, by) for by in INPUTS
             }
             loops = [t["loop"] for t in own if t["loop"]]
             if loops:
@@ -477,13 +493,8 @@ def main() -> None:
     for material, c in report["calibration"].items():
         lines.append(f"| {material} | {c['frame_ratio_threshold']:.3f} | {c['joint_threshold']:.3f} |")
     lines.append("")
-    for by in ("frames", "joints") if report["test"] else ():
-        what = (
-            "tactile images (the default given frames)"
-            if by == "frames"
-            else "proximal positions (without frames)"
-        )
-        lines += [f"## {what}", ""]
+    for by in INPUTS if report["test"] else ():
+        lines += [f"## {INPUTS[by]}", ""]
         keys = sorted({k for r in report["test"].values() for k in r[by]["changes"]})
         lines.append(
             "| material / world | "

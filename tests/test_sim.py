@@ -12,7 +12,7 @@ import pytest
 
 from lerobot_densetact.constants import MAX_LAYERS, OPEN_POSE_RAD
 from lerobot_densetact.protocol import RUB_TEST
-from lerobot_densetact.sim import MATERIALS, SimMotor, Trial, World, simulate_trial
+from lerobot_densetact.sim import MATERIALS, SimMotor, SimulatedTrial, World, simulate_trial
 from lerobot_densetact.sim.materials import REFERENCE_SPEED, SLIDE_SPEED, Friction, Stack, sample_params
 from lerobot_densetact.sim.motor import RAD_PER_TICK, rad_to_ticks, ticks_to_rad
 from lerobot_densetact.sim.trial import PHASE_RUB
@@ -33,7 +33,7 @@ def _arm(world: World) -> None:
         m.torque_enabled = True
 
 
-def _opening(trial: Trial) -> float:
+def _opening(trial: SimulatedTrial) -> float:
     """Angle between the proximal joints (right - left, measured) at the start of the rub."""
     first = np.nonzero(trial.phase == PHASE_RUB)[0][0]
     return float(trial.joint_pos[first, 2] - trial.joint_pos[first, 0])

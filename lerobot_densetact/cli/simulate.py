@@ -49,7 +49,7 @@ from lerobot_densetact.constants import FPS, MAX_LAYERS, TACTILE_SENSORS, VIDEO_
 from lerobot_densetact.data.card import check_pushable, push_dataset
 from lerobot_densetact.data.labels import format_task
 from lerobot_densetact.data.simulated import (
-    Trial,
+    TrialKey,
     finish_interrupted_merge,
     make_room_for_a_new_run,
     merge_trials,
@@ -240,14 +240,14 @@ def simulate(cfg: SimulateConfig) -> LeRobotDataset:
     return dataset
 
 
-def recording_order(cfg: SimulateConfig) -> list[Trial]:
+def recording_order(cfg: SimulateConfig) -> list[TrialKey]:
     """Every trial of ``cfg`` in the order a person would record them (``cfg.order``)."""
     if cfg.order == "interleaved":
         return [(k, e) for e in range(cfg.episodes_per_class) for k in cfg.layers]
     return [(k, e) for k in cfg.layers for e in range(cfg.episodes_per_class)]
 
 
-def session_positions(cfg: SimulateConfig) -> dict[Trial, float]:
+def session_positions(cfg: SimulateConfig) -> dict[TrialKey, float]:
     """Each trial's place in the drifting session, scaled by ``cfg.drift`` (``sim.World``'s
     ``session_position``): from -drift/2 for the first trial recorded to +drift/2 for the last."""
     order = recording_order(cfg)
@@ -279,7 +279,7 @@ def run_settings(cfg: SimulateConfig) -> dict:
 
 def record_trials(
     cfg: SimulateConfig,
-    trials: list[Trial],
+    trials: list[TrialKey],
     parts: Path,
     progress: Callable[[int], object],
     parallel_encoding: bool = True,
@@ -390,7 +390,7 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def _worker(
-    cfg: SimulateConfig, trials: list[Trial], parts: Path, queue, index: int, parent_pid: int
+    cfg: SimulateConfig, trials: list[TrialKey], parts: Path, queue, index: int, parent_pid: int
 ) -> None:
     _die_with_parent(parent_pid)
     signal.signal(
@@ -418,7 +418,7 @@ def _started_ignoring_sigint() -> Iterator[None]:
 
 
 def _record_in_parallel(
-    cfg: SimulateConfig, trials: list[Trial], parts: Path, workers: int, bar: tqdm
+    cfg: SimulateConfig, trials: list[TrialKey], parts: Path, workers: int, bar: tqdm
 ) -> None:
     """One simulated gripper per process, each on its share of the trials, all into the parts folder.
 

@@ -29,7 +29,7 @@ RUN_FILE = "run.json"
 # trials at 128x96 (7.5 MB a trial). Files of a few trials keep the merge linear in the trials.
 MERGE_DATA_FILE_MB = 20
 _TRIAL_DIR = re.compile(r"trial_L(\d+)_E(\d+)$")
-Trial = tuple[int, int]  # (layers, episode): with the run's seed and material, all that makes a trial
+TrialKey = tuple[int, int]  # (layers, episode): with the run's seed and material, all that makes a trial
 
 
 def parts_dir(root: Path) -> Path:
@@ -37,12 +37,12 @@ def parts_dir(root: Path) -> Path:
     return root.with_name(f".{root.name}.parts")
 
 
-def trial_name(trial: Trial) -> str:
+def trial_name(trial: TrialKey) -> str:
     """The name of a trial's one-episode dataset in the parts folder (and of its repo id's suffix)."""
     return f"trial_L{trial[0]}_E{trial[1]:04d}"
 
 
-def finished_trials(parts: Path) -> dict[Trial, Path]:
+def finished_trials(parts: Path) -> dict[TrialKey, Path]:
     """The trials whose one-episode dataset is finalised (a folder with the trial's name, not ``.tmp``)."""
     out = {}
     if parts.is_dir():
@@ -59,7 +59,7 @@ def read_manifest(root: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def manifest_trials(manifest: dict | None) -> list[Trial]:
+def manifest_trials(manifest: dict | None) -> list[TrialKey]:
     """The trials of a root's episodes, in episode order, from its manifest (none without one)."""
     return [(t["layers"], t["episode"]) for t in manifest["trials"]] if manifest else []
 
@@ -117,10 +117,10 @@ def _check_same_run(recorded: dict, now: dict, where: Path) -> None:
         )
 
 
-def resumable_trials(root: Path, parts: Path, run: dict) -> set[Trial]:
+def resumable_trials(root: Path, parts: Path, run: dict) -> set[TrialKey]:
     """The trials a partial run finished, in its root and its parts folder; an error where they are not
     this run's."""
-    done: set[Trial] = set()
+    done: set[TrialKey] = set()
     if root.exists():
         manifest = read_manifest(root)
         if manifest is None:
@@ -149,7 +149,7 @@ def finish_interrupted_merge(root: Path) -> None:
     shutil.rmtree(merging, ignore_errors=True)
 
 
-def merge_trials(repo_id: str, root: Path, order: list[Trial], run: dict) -> list[Trial]:
+def merge_trials(repo_id: str, root: Path, order: list[TrialKey], run: dict) -> list[TrialKey]:
     """Add the finished trials of the parts folder to the root, after the episodes it holds, in the order of
     ``order``; return the trials the root holds.
 

@@ -5,7 +5,7 @@ Plain numpy/OpenCV, no LeRobot imports. See ``docs/simulator.md``.
 
 from .materials import MATERIALS, Material, TrialParams, sample_params
 from .motor import SimMotor, rad_to_ticks, ticks_to_rad
-from .trial import PHASE_NAMES, Trial, simulate_trial
+from .trial import PHASE_NAMES, SimulatedTrial, simulate_trial
 from .world import World
 
 __all__ = [
@@ -13,7 +13,7 @@ __all__ = [
     "PHASE_NAMES",
     "Material",
     "SimMotor",
-    "Trial",
+    "SimulatedTrial",
     "TrialParams",
     "World",
     "rad_to_ticks",

@@ -13,14 +13,14 @@ from .materials import Material, TrialParams
 from .motor import MODE_CURRENT_POSITION, RAD_PER_TICK, rad_to_ticks
 from .world import World, check_positive
 
-# Phases of a trial, as recorded in ``Trial.phase`` ("rest" is the hold after the rub, "opening" the
+# Phases of a trial, as recorded in ``SimulatedTrial.phase`` ("rest" is the hold after the rub, "opening" the
 # release and the hold open after it).
 PHASE_IDLE, PHASE_CLOSING, PHASE_SETTLE, PHASE_RUB, PHASE_OPENING, PHASE_REST = 0, 1, 2, 3, 4, 5
 PHASE_NAMES = ("idle", "closing", "settle", "rub", "opening", "rest")
 
 
 @dataclass
-class Trial:
+class SimulatedTrial:
     """Arrays at the camera rate (T frames) and what the trial drew and did.
 
     ``joint_pos`` is measured (the encoders, quantised to ticks), ``joint_cmd`` the commanded positions
@@ -99,7 +99,7 @@ def simulate_trial(
     open_s: float | None = None,
     hold_open_s: float | None = None,
     remove_layer_at_s: float | None = None,
-) -> Trial:
+) -> SimulatedTrial:
     """Run one trial of ``protocol`` (:data:`~lerobot_densetact.protocol.PAPER` by default).
 
     The script does what the robot stack does: Operating_Mode 5, P 600, I 0, D 500, current limit 350 mA,
@@ -269,7 +269,7 @@ def simulate_trial(
 
     h, w = (height, width) if render else (0, 0)
     empty = np.zeros((len(rec["t"]), h, w, 3), np.uint8)
-    return Trial(
+    return SimulatedTrial(
         material=world.material.name,
         layers=int(layers),
         seed=int(seed),
