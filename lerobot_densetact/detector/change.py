@@ -159,8 +159,10 @@ def _statistic(past: np.ndarray, now: np.ndarray, quanta: np.ndarray) -> float:
 
 
 def small_grey(image: np.ndarray) -> np.ndarray:
-    """An (H, W, 3) uint8 RGB frame as the FRAME_SIZE float32 grey image the frame distance compares."""
-    grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    """An (H, W, 3) uint8 RGB frame, or its (H, W) grey, as the FRAME_SIZE float32 grey image the frame
+    distance compares."""
+    image = np.ascontiguousarray(image)
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     return cv2.resize(grey, FRAME_SIZE, interpolation=cv2.INTER_AREA).astype(np.float32)
 
 
@@ -290,7 +292,7 @@ class ChangeDetector:
         time_s: float | None = None,
     ) -> Change | None:
         """Take the frame's joint values (``names`` order) and, if given, its tactile images (sensor ->
-        (H, W, 3) uint8 RGB). ``time_s``: when the frame was taken, in seconds on any clock (the trial's
+        (H, W, 3) uint8 RGB, or the frame's (H, W) grey). ``time_s``: when the frame was taken, in seconds on any clock (the trial's
         first frame is its zero); without it, ``steps`` frame intervals after the previous frame (> 1 when
         frames were missed). Returns the change once seen, else None."""
         if time_s is None:

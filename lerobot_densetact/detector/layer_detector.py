@@ -59,6 +59,7 @@ from lerobot_densetact.tactile.flow import (
     DEFAULT_FLOW_METHOD,
     FLOW_METHODS,
     FlowComputer,
+    native_gray,
     rescale_to_interval,
 )
 
@@ -221,7 +222,7 @@ class LayerDetector:
         self._estimate_now: LayerEstimate | None = None
         self._head: tuple | None = None  # the head under way: its stages and the frames its window ends at
         self._published: tuple[np.ndarray, int] | None = None  # the latest finished head's output
-        self._last_images: dict[str, np.ndarray] = {}
+        self._last_greys: dict[str, np.ndarray] = {}
         self._last_flows: dict[str, np.ndarray] = {}
         for computer in self._flow.values():
             computer.reset()
@@ -316,22 +317,24 @@ class LayerDetector:
             if intervals_s is not None and self._skipped_intervals:
                 intervals_s = {s: dt + self._skipped_intervals.get(s, 0.0) for s, dt in intervals_s.items()}
             self._skipped_intervals = {}
-        flows = {}
-        repeated = bool(self._last_images) and all(
-            np.array_equal(images[s], self._last_images[s]) for s in self.sensors
-        )
         for sensor in self.sensors:
-            image = np.asarray(images[sensor])
-            self._check_image(sensor, image)
+            self._check_image(sensor, np.asarray(images[sensor]))
+        # Each frame in grey at its own size, once: the flow and the change detector both start from it.
+        greys = {s: native_gray(images[s]) for s in self.sensors}
+        repeated = bool(self._last_greys) and all(
+            np.array_equal(greys[s], self._last_greys[s]) for s in self.sensors
+        )
+        flows = {}
+        for sensor in self.sensors:
             if repeated:  # a camera that gave the same frame again: the motion did not stop
                 flows[sensor] = self._last_flows[sensor]
             else:
-                flows[sensor] = self._flow[sensor](image)
-                self._last_images[sensor] = image
+                flows[sensor] = self._flow[sensor](greys[sensor])
                 if self.nominal_interval_s is not None and intervals_s is not None:
                     flows[sensor] = rescale_to_interval(
                         flows[sensor], intervals_s[sensor], self.nominal_interval_s
                     )
+        self._last_greys = greys
         rescaled = self.nominal_interval_s is not None and intervals_s is not None
         return self.update_flow(
             flows,
@@ -340,7 +343,7 @@ class LayerDetector:
             bridged=repeated,
             motors=motors,
             rescaled=rescaled,
-            images=images,
+            images=greys,
             time_s=time_s,
         )
 
@@ -358,8 +361,8 @@ class LayerDetector:
         """The estimate after one more frame given its flow (sensor -> (2, 96, 128), as in a prepared
         dataset) instead of its images: for prepared datasets, and the last step of :meth:`update`.
         ``rescaled``: the flow is already per nominal frame interval, so frames missed before it repeat it
-        without sharing its magnitude. ``images``: the frames the flow came from, and ``time_s`` when they were
-        taken, for the change detector."""
+        without sharing its magnitude. ``images``: the frames the flow came from ((H, W, 3) RGB or (H, W)
+        grey), and ``time_s`` when they were taken, for the change detector."""
         for sensor in self.sensors:
             if sensor not in flows:
                 raise DenseTactError(f"No flow for {sensor}: the model reads {self.sensors}. {PREPARE_HINT}.")

@@ -147,11 +147,9 @@ def get_flow_method(name: str) -> FlowMethod:
         ) from None
 
 
-def to_gray(image: np.ndarray, size: tuple[int, int] = REFERENCE_SIZE) -> np.ndarray:
-    """An RGB (H, W, 3), RGBA or gray (H, W) uint8 image as a gray uint8 image of ``size`` (width, height).
-
-    Downscaling uses INTER_AREA, upscaling INTER_LINEAR. Float images in [0, 1] are accepted.
-    """
+def native_gray(image: np.ndarray) -> np.ndarray:
+    """An RGB (H, W, 3), RGBA, channel-first or gray (H, W) image as a gray uint8 (H, W) image of its own
+    size. Float images in [0, 1] are accepted."""
     image = np.asarray(image)
     if image.dtype != np.uint8:
         if np.issubdtype(image.dtype, np.floating) and image.size and float(image.max()) <= 1.0:
@@ -168,6 +166,15 @@ def to_gray(image: np.ndarray, size: tuple[int, int] = REFERENCE_SIZE) -> np.nda
             image = cv2.cvtColor(image, cv2.COLOR_RGBA2GRAY)
     if image.ndim != 2:
         raise ValueError(f"Expected an (H, W), (H, W, 3) or (3, H, W) image, got shape {image.shape}.")
+    return np.ascontiguousarray(image)
+
+
+def to_gray(image: np.ndarray, size: tuple[int, int] = REFERENCE_SIZE) -> np.ndarray:
+    """An image as :func:`native_gray` takes it, as a gray uint8 image of ``size`` (width, height).
+
+    Downscaling uses INTER_AREA, upscaling INTER_LINEAR.
+    """
+    image = native_gray(image)
     height, width = image.shape
     if (width, height) != tuple(size):
         shrink = width >= size[0] and height >= size[1]
@@ -273,10 +280,11 @@ class FlowComputer:
 
     def pair(self, prev_gray: np.ndarray, next_gray: np.ndarray) -> np.ndarray:
         """Pooled (2, 96, 128) flow between two gray frames already at the compute size."""
-        flow = scale_to_reference(self.dense(prev_gray, next_gray), self.method.compute_size)
-        if self.method.pooling == "paper":
-            return pool_polar(flow)
-        return vectors_to_polar(pool_vectors(flow))
+        flow = self.dense(prev_gray, next_gray)
+        if self.method.pooling == "paper":  # magnitudes before pooling: in reference pixels first
+            return pool_polar(scale_to_reference(flow, self.method.compute_size))
+        # Pooling is a block mean, so the vectors may be scaled after it: on 16 times fewer of them.
+        return vectors_to_polar(scale_to_reference(pool_vectors(flow), self.method.compute_size))
 
     def __call__(self, frame: np.ndarray) -> np.ndarray:
         gray = to_gray(frame, self.method.compute_size)
