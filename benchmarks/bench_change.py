@@ -457,9 +457,7 @@ def main() -> None:
                 for t in trials
                 if t["split"] == "test" and t["material"] == material and t["world"] == world
             ]
-            report["test"][f"{material}/{world}"] = {
-                by: score(own, calibration, by) for by in INPUTS
-            }
+            report["test"][f"{material}/{world}"] = {by: score(own, calibration, by) for by in INPUTS}
             loops = [t["loop"] for t in own if t["loop"]]
             if loops:
                 report["loop"][f"{material}/{world}"] = {

@@ -552,12 +552,11 @@ def main() -> None:
         metavar="REF",
         help="instead: this tree's live detector beside commit REF's, side by side (detector_side_by_side.py)",
     )
-    ap.add_argument("--rounds", type=int, default=3, help="with --baseline: turns each detector takes")
-    ap.add_argument("--child", nargs=3, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--rounds", type=int, default=3, help="with --baseline: times the trial is streamed")
+    ap.add_argument("--child", nargs=2, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        config, observations_path, warmup = args.child
-        print(json.dumps(side_by_side.child(json.loads(config), observations_path, int(warmup))))
+        side_by_side.child(json.loads(args.child[0]), args.child[1])
         return
     if args.baseline:
         compare_with(args)
@@ -714,10 +713,11 @@ def compare_with(args: argparse.Namespace) -> None:
             f"What was timed: `LayerDetector.update(observation)`, end to end, on {frames['source']}, every frame "
             f"after the first {res['warmup']}; the observation as `DenseTactGripper.get_observation()` returns "
             "it. Untrained weights (the cost does not depend on them), torch and OpenCV on one thread each. Each "
-            "(tree, configuration) ran in a process of its own with `PYTHONPATH` at its tree, the processes in "
-            f"turns, {res['rounds']} rounds; the frames of all rounds are pooled. The paper's window is full "
-            "from frame 200 on: its 'full window' column is those frames alone. RSS: the process's, the trial's "
-            "255 pairs of 1024x768 frames (1.2 GB) included; what streaming adds is peak less before. Goal: 30 Hz (1000 / mean ms) and p99 "
+            "(tree, configuration) ran in a process of its own with `PYTHONPATH` at its tree, all of them up at "
+            "once and taking each frame in turn, in an order rotating from frame to frame; the trial was "
+            f"streamed {res['rounds']} times from a reset, and the frames of all rounds are pooled. The paper's window is full "
+            "from frame 200 on: its 'full window' column is those frames alone. Own RSS: a process's anonymous "
+            "resident memory (`RssAnon`), without the trial's frames, which it maps from files. Goal: 30 Hz (1000 / mean ms) and p99 "
             "under 33 ms.",
             "",
             side_by_side.to_markdown(res),

@@ -1,12 +1,12 @@
 """``bench_detector.py --baseline REF``: the live detector of this tree and of commit ``REF``, side by side in
 one run, for the configurations the 30 Hz goal names.
 
-Each (tree, configuration) streams the same simulated trial (saved once by the parent) in a process of its
-own, with ``PYTHONPATH`` pointing at its tree, so that two versions of the package never share a process.
-The processes take turns, configuration by configuration and round by round (``--rounds``), so that the
-shared machine's load falls on both trees alike. A process times ``LayerDetector.update`` on every frame
-after the warm-up and returns the times and each frame's estimate; the parent pools the rounds and checks
-that both trees give the same estimates.
+Each (tree, configuration) is a detector in a process of its own, with ``PYTHONPATH`` at its tree, so that
+two versions of the package never share a process. All of them stay up and take the same frame in turn,
+frame by frame, in an order that rotates from frame to frame, so that the shared machine's load falls on
+every row alike; the trial (saved once by the parent as ``.npy`` files, mapped by each process) is streamed
+from a reset ``--rounds`` times. A process times ``LayerDetector.update`` itself; the parent pools the rounds
+and checks that the trees give the same estimates.
 """
 
 from __future__ import annotations
@@ -35,8 +35,10 @@ CONFIGS: dict[str, dict] = {
 METHOD = "dis_ultrafast"
 
 
-def child(config: dict, observations_path: str, warmup: int) -> dict:
-    """Stream the saved trial through one detector of the tree on ``sys.path``: per-frame ms and estimates."""
+def child(config: dict, observations_dir: str) -> None:
+    """One detector of the tree on ``sys.path``, serving the parent over stdin/stdout: a line with a frame
+    index streams that frame and answers its ms, estimate and age; "reset" starts the trial again; "end"
+    answers the process's memory and exits."""
     import bench_detector as bd
     import cv2
     import torch
@@ -45,14 +47,11 @@ def child(config: dict, observations_path: str, warmup: int) -> dict:
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    z = np.load(observations_path)
-    names = [str(n) for n in z["names"]]
-    scalars = z["scalars"]
-    obs = [
-        {**dict(zip(names, map(float, row), strict=True)), bd.TACTILE_LEFT: left, bd.TACTILE_RIGHT: right}
-        for row, left, right in zip(scalars, z["left"], z["right"], strict=True)
-    ]
-    state = np.array([[o[k] for k in bd.STATE_FEATURES] for o in obs], dtype=np.float32)
+    folder = Path(observations_dir)
+    names = [str(n) for n in np.load(folder / "names.npy")]
+    scalars = np.load(folder / "scalars.npy")
+    left, right = (np.load(folder / f"{s}.npy", mmap_mode="r") for s in ("left", "right"))
+    state = scalars[:, [names.index(k) for k in bd.STATE_FEATURES]].astype(np.float32)
     n_frames, stride = bd.WINDOWS[config["window"]]
     policy, pre = bd.build_policy(n_frames, stride, state.mean(0), state.std(0))
     policy.config.flow_info = bd.flow_info(METHOD)
@@ -62,40 +61,43 @@ def child(config: dict, observations_path: str, warmup: int) -> dict:
             raise SystemExit("this tree's LayerDetector has no head_every")
         kwargs["head_every"] = config["head_every"]
     detector = LayerDetector(policy, pre, **kwargs)
-    before = _rss_mb("VmRSS")
-    ms, probabilities, ages = [], [], []
-    for o in obs:
+    before = _rss_mb("RssAnon")
+    print(json.dumps({"window_span": policy.config.window_span}), flush=True)
+    for line in sys.stdin:
+        command = line.strip()
+        if command == "reset":
+            detector.reset()
+            print("{}", flush=True)
+            continue
+        if command == "end":
+            print(json.dumps({"before_streaming": before, "after_streaming": _rss_mb("RssAnon")}), flush=True)
+            return
+        i = int(command)
+        observation = dict(zip(names, map(float, scalars[i]), strict=True))
+        observation[bd.TACTILE_LEFT] = np.array(left[i])  # in memory, as a camera's frame is
+        observation[bd.TACTILE_RIGHT] = np.array(right[i])
         t = time.perf_counter()
-        estimate = detector.update(o)
-        ms.append((time.perf_counter() - t) * 1e3)
-        probabilities.append(estimate.probabilities.tolist())
-        ages.append(getattr(estimate, "age", 0))
-    return {
-        "rss_mb": {"before_streaming": before, "peak": _rss_mb("VmHWM")},
-        "ms": ms[warmup:],
-        "probabilities": probabilities,
-        "ages": ages[warmup:],
-        "full_window_from": policy.config.window_span,
-    }
+        estimate = detector.update(observation)
+        ms = (time.perf_counter() - t) * 1e3
+        answer = {"ms": ms, "p": estimate.probabilities.tolist(), "age": getattr(estimate, "age", 0)}
+        print(json.dumps(answer), flush=True)
 
 
 def _rss_mb(field: str) -> float:
-    """This process's resident memory (``VmRSS``) or its peak so far (``VmHWM``), in MB."""
+    """A field of this process's ``/proc/self/status`` in MB: ``RssAnon``, its own resident memory, leaves
+    out the trial's frames, which it maps from files."""
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith(field + ":"):
             return int(line.split()[1]) / 1024
     return float("nan")
 
 
-def save_observations(obs: list[dict], path: Path, tactile: tuple[str, str]) -> None:
+def save_observations(obs: list[dict], folder: Path, tactile: tuple[str, str]) -> None:
     names = [k for k in obs[0] if k not in tactile]
-    np.savez(
-        path,
-        names=np.array(names),
-        scalars=np.array([[o[k] for k in names] for o in obs], dtype=np.float64),
-        left=np.stack([o[tactile[0]] for o in obs]),
-        right=np.stack([o[tactile[1]] for o in obs]),
-    )
+    np.save(folder / "names.npy", np.array(names))
+    np.save(folder / "scalars.npy", np.array([[o[k] for k in names] for o in obs], dtype=np.float64))
+    for name, key in zip(("left", "right"), tactile, strict=True):
+        np.save(folder / f"{name}.npy", np.stack([o[key] for o in obs]))
 
 
 def baseline_tree(ref: str, into: Path) -> tuple[Path, str]:
@@ -112,14 +114,26 @@ def baseline_tree(ref: str, into: Path) -> tuple[Path, str]:
     return into, commit
 
 
-def run_child(tree: Path, config: dict, observations_path: Path, warmup: int) -> dict:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tree), str(HERE)])}
-    args = [sys.executable, str(HERE / "bench_detector.py"), "--child", json.dumps(config)]
-    args += [str(observations_path), str(warmup)]
-    done = subprocess.run(args, env=env, capture_output=True, text=True)
-    if done.returncode:
-        raise SystemExit(f"the {tree} detector failed:\n{done.stderr[-3000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+class Detector:
+    """A child process holding one (tree, configuration) detector."""
+
+    def __init__(self, tree: Path, config: dict, observations_dir: Path):
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tree), str(HERE)])}
+        args = [sys.executable, str(HERE / "bench_detector.py"), "--child", json.dumps(config)]
+        self.tree = tree
+        self.process = subprocess.Popen(
+            [*args, str(observations_dir)], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+        self.window_span = self.ask(None)["window_span"]
+
+    def ask(self, command: str | None) -> dict:
+        if command is not None:
+            self.process.stdin.write(command + "\n")
+            self.process.stdin.flush()
+        line = self.process.stdout.readline()
+        if not line:
+            raise SystemExit(f"the {self.tree} detector exited with status {self.process.wait()}")
+        return json.loads(line)
 
 
 def summarise(ms: np.ndarray) -> dict:
@@ -134,11 +148,11 @@ def summarise(ms: np.ndarray) -> dict:
 
 
 def compare(obs: list[dict], tactile: tuple[str, str], ref: str, rounds: int, warmup: int) -> dict:
-    """Run every (tree, configuration) ``rounds`` times, in turns; the pooled timings and the checks."""
+    """Stream the trial ``rounds`` times through every (tree, configuration), frame by frame in turns; the
+    pooled timings and the checks."""
     with tempfile.TemporaryDirectory(prefix="bench_detector_") as tmp:
         tmp = Path(tmp)
-        observations_path = tmp / "observations.npz"
-        save_observations(obs, observations_path, tactile)
+        save_observations(obs, tmp, tactile)
         base, commit = baseline_tree(ref, tmp)
         trees = {"this tree": ROOT, f"baseline {commit[:7]}": base}
         jobs = [
@@ -147,58 +161,65 @@ def compare(obs: list[dict], tactile: tuple[str, str], ref: str, rounds: int, wa
             for tree in trees
             if tree == "this tree" or config["head_every"] == 1
         ]
-        runs: dict[tuple[str, str], list[dict]] = {job: [] for job in jobs}
+        print(f"starting {len(jobs)} detectors ...", flush=True)
+        detectors = {job: Detector(trees[job[0]], CONFIGS[job[1]], tmp) for job in jobs}
+        answers: dict[tuple[str, str], list[list[dict]]] = {job: [] for job in jobs}
+        turn = 0
         for r in range(rounds):
-            order = jobs[r % len(jobs) :] + jobs[: r % len(jobs)]  # rotated, so no job always goes first
-            for tree, name in order:
-                print(f"round {r + 1}/{rounds}: {tree}, {name} ...", flush=True)
-                runs[(tree, name)].append(run_child(trees[tree], CONFIGS[name], observations_path, warmup))
+            print(
+                f"round {r + 1}/{rounds}: {len(obs)} frames, each through {len(jobs)} detectors", flush=True
+            )
+            for job, detector in detectors.items():
+                detector.ask("reset")
+                answers[job].append([])
+            for i in range(len(obs)):
+                order = jobs[turn % len(jobs) :] + jobs[: turn % len(jobs)]
+                turn += 1
+                for job in order:
+                    answers[job][-1].append(detectors[job].ask(str(i)))
+        memory = {job: detector.ask("end") for job, detector in detectors.items()}
+        for detector in detectors.values():
+            detector.process.wait()
     rows = []
-    for (tree, name), parts in runs.items():
-        ms = np.concatenate([p["ms"] for p in parts])
-        span = parts[0]["full_window_from"]
-        full = np.concatenate([p["ms"][max(0, span - warmup) :] for p in parts])
-        ages = np.concatenate([p["ages"] for p in parts])
+    for job, streams in answers.items():
+        tree, name = job
+        span = detectors[job].window_span
+        ms = np.array([a["ms"] for stream in streams for a in stream[warmup:]])
+        full = np.array([a["ms"] for stream in streams for a in stream[max(warmup, span) :]])
+        ages = np.array([a["age"] for stream in streams for a in stream[warmup:]])
         row = {"tree": tree, "configuration": name, **summarise(ms)}
         row["full_window"] = summarise(full) if full.size else None
         row["age_frames"] = {"min": int(ages.min()), "max": int(ages.max())}
-        row["rss_mb"] = {
-            "before_streaming": max(p["rss_mb"]["before_streaming"] for p in parts),
-            "peak": max(p["rss_mb"]["peak"] for p in parts),
-            "growth_while_streaming": max(
-                p["rss_mb"]["peak"] - p["rss_mb"]["before_streaming"] for p in parts
-            ),
-        }
+        row["rss_mb"] = memory[job]
         row["meets_goal"] = bool(row["fps"] >= 30.0 and row["p99_ms"] < 33.0)
         rows.append(row)
+
+    def probabilities(job: tuple[str, str]) -> np.ndarray:
+        return np.array([[a["p"] for a in stream] for stream in answers[job]])  # (rounds, frames, 4)
+
     checks = {}
-    for name, config in CONFIGS.items():
-        if config["head_every"] != 1:
-            continue
-        a = np.array(runs[("this tree", name)][0]["probabilities"])
-        b = np.array(runs[(next(t for t in trees if t != "this tree"), name)][0]["probabilities"])
-        checks[f"{name}: this tree vs baseline, max |p difference|"] = float(np.abs(a - b).max())
+    baseline = next(t for t in trees if t != "this tree")
     for name, config in CONFIGS.items():
         if config["head_every"] == 1:
+            diff = np.abs(probabilities(("this tree", name)) - probabilities((baseline, name))).max()
+            checks[f"{name}: this tree vs baseline, max |p difference|"] = float(diff)
             continue
         every = next(
             n for n, c in CONFIGS.items() if c["window"] == config["window"] and c["head_every"] == 1
         )
-        whole = np.array(runs[("this tree", every)][0]["probabilities"])
-        spread = runs[("this tree", name)][0]
-        p = np.array(spread["probabilities"])[warmup:]
-        ages = np.array(spread["ages"])
-        frames = np.arange(warmup, warmup + len(ages))
-        checks[f"{name}: vs the whole head on the same window, max |p difference|"] = float(
-            np.abs(p - whole[frames - ages]).max()
-        )
+        whole = probabilities(("this tree", every))
+        spread = probabilities(("this tree", name))
+        ages = np.array([[a["age"] for a in stream] for stream in answers[("this tree", name)]])
+        frames = np.arange(ages.shape[1])
+        diff = max(np.abs(spread[r] - whole[r][frames - ages[r]]).max() for r in range(rounds))
+        checks[f"{name}: vs the whole head on the same window, max |p difference|"] = float(diff)
     return {"baseline": commit, "rounds": rounds, "warmup": warmup, "rows": rows, "checks": checks}
 
 
 def to_markdown(res: dict) -> str:
     lines = [
         "| configuration | tree | frames | fps | mean ms | p50 ms | p99 ms | max ms | full window: p50 / p99 ms "
-        "| estimate's age (frames) | RSS MB: before streaming / peak | 30 Hz, p99 < 33 ms |",
+        "| estimate's age (frames) | own RSS MB: before / after streaming | 30 Hz, p99 < 33 ms |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(res["rows"], key=lambda r: (r["configuration"], r["tree"])):
@@ -208,7 +229,7 @@ def to_markdown(res: dict) -> str:
             f"| {r['configuration']} | {r['tree']} | {r['frames']} | {r['fps']:.1f} | {r['mean_ms']:.1f} | "
             f"{r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['max_ms']:.1f} | "
             + (f"{full['p50_ms']:.1f} / {full['p99_ms']:.1f}" if full else "-")
-            + f" | {age['min']}-{age['max']} | {r['rss_mb']['before_streaming']:.0f} / {r['rss_mb']['peak']:.0f} | {'yes' if r['meets_goal'] else 'no'} |"
+            + f" | {age['min']}-{age['max']} | {r['rss_mb']['before_streaming']:.0f} / {r['rss_mb']['after_streaming']:.0f} | {'yes' if r['meets_goal'] else 'no'} |"
         )
     lines += ["", "Checks (estimates, frame by frame):", ""]
     lines += [f"- {k}: {v:.2e}" for k, v in res["checks"].items()]
