@@ -712,7 +712,8 @@ def compare_with(args: argparse.Namespace) -> None:
             "",
             f"What was timed: `LayerDetector.update(observation)`, end to end, on {frames['source']}, every frame "
             f"after the first {res['warmup']}; the observation as `DenseTactGripper.get_observation()` returns "
-            "it. Untrained weights (the cost does not depend on them), torch and OpenCV on one thread each. Each "
+            "it. Untrained weights (the cost does not depend on them), torch and OpenCV set to one thread each "
+            "(this tree's detector computes its two sensors' flows at once, one in a worker thread). Each "
             "(tree, configuration) ran in a process of its own with `PYTHONPATH` at its tree, all of them up at "
             "once and taking each frame in turn, in an order rotating from frame to frame; the trial was "
             f"streamed {res['rounds']} times from a reset, and the frames of all rounds are pooled. The paper's window is full "

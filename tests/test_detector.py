@@ -184,6 +184,27 @@ def test_observations_give_the_flow_a_prepared_dataset_would_hold(image_detector
         np.testing.assert_allclose(got.probabilities, want.probabilities, atol=1e-6)
 
 
+def test_each_sensor_gets_the_flow_of_its_own_frames(image_detector, episode):
+    """The sensors' flows are computed at once, one in a worker thread: each must still be its own
+    sensor's."""
+    detector = image_detector
+    names = detector.state_names
+    frames = {
+        s: [_texture(np.random.default_rng(k), shift * t) for t in range(3)]
+        for k, (s, shift) in enumerate(zip(TACTILE_SENSORS, (2, 5), strict=True))
+    }
+    detector.reset()
+    for t in range(3):
+        detector.update(
+            _observation({s: frames[s][t] for s in TACTILE_SENSORS}, episode[OBS_STATE][t], names)
+        )
+    for sensor, flows in detector.last_flows.items():
+        reference = FlowComputer("farneback_quarter")
+        want = [reference(frame) for frame in frames[sensor]][-1]
+        np.testing.assert_array_equal(flows, want, err_msg=sensor)
+    assert not np.array_equal(*detector.last_flows.values())
+
+
 def test_a_model_trained_on_rescaled_flow_gets_each_frame_rescaled_by_its_interval(policy_and_pre, episode):
     """As `densetact prepare` rescaled the training flow with the recorded frame intervals, the detector
     rescales each live frame's flow with the interval the gripper reports for it, and places the frame in

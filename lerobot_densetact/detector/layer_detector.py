@@ -36,8 +36,11 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +74,16 @@ PAPER_RELEASE = "paper_release"  # the paper's published flow (data/paper_npz.py
 # docstring): under one, so that a loop a little early on the grid loses no frame; well over a half, so
 # that a loop at three times the rate gives every third frame, not every second.
 RESAMPLE_INTERVALS = 0.75
+
+
+@cache
+def _flow_worker() -> ThreadPoolExecutor:
+    """The thread that computes the second sensor's flow; one for the process, so that a detector holds no
+    thread of its own (LeRobot copies processor steps, and a thread pool cannot be copied)."""
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="densetact-flow")
+
+
+os.register_at_fork(after_in_child=_flow_worker.cache_clear)  # a forked child has the pool but not its thread
 
 
 @dataclass(frozen=True)
@@ -324,16 +337,15 @@ class LayerDetector:
         repeated = bool(self._last_greys) and all(
             np.array_equal(greys[s], self._last_greys[s]) for s in self.sensors
         )
-        flows = {}
-        for sensor in self.sensors:
-            if repeated:  # a camera that gave the same frame again: the motion did not stop
-                flows[sensor] = self._last_flows[sensor]
-            else:
-                flows[sensor] = self._flow[sensor](greys[sensor])
-                if self.nominal_interval_s is not None and intervals_s is not None:
-                    flows[sensor] = rescale_to_interval(
-                        flows[sensor], intervals_s[sensor], self.nominal_interval_s
-                    )
+        if repeated:  # a camera that gave the same frame again: the motion did not stop
+            flows = {s: self._last_flows[s] for s in self.sensors}
+        else:
+            flows = self._flows_of(greys)
+            if self.nominal_interval_s is not None and intervals_s is not None:
+                flows = {
+                    s: rescale_to_interval(f, intervals_s[s], self.nominal_interval_s)
+                    for s, f in flows.items()
+                }
         self._last_greys = greys
         rescaled = self.nominal_interval_s is not None and intervals_s is not None
         return self.update_flow(
@@ -422,6 +434,16 @@ class LayerDetector:
             )
         values = np.array([motors[n] for n in self.change_detector.names]) if motors else None
         self.change_detector.update(values, images, steps=steps, time_s=time_s)
+
+    def _flows_of(self, greys: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Each sensor's flow of its new frame, the sensors' at once: the others' in a worker thread while
+        this one computes the first's (OpenCV lets go of the GIL), which halves the flow's time on two
+        cores (``benchmarks/results/detector_side_by_side.md``)."""
+        first, *others = self.sensors
+        pending = {s: _flow_worker().submit(self._flow[s], greys[s]) for s in others}
+        flows = {first: self._flow[first](greys[first])}
+        flows.update({s: job.result() for s, job in pending.items()})
+        return flows
 
     def _check_image(self, sensor: str, image: np.ndarray) -> None:
         if image.ndim != 3 or image.shape[2] != 3:
