@@ -292,9 +292,9 @@ class ChangeDetector:
         time_s: float | None = None,
     ) -> Change | None:
         """Take the frame's joint values (``names`` order) and, if given, its tactile images (sensor ->
-        (H, W, 3) uint8 RGB, or the frame's (H, W) grey). ``time_s``: when the frame was taken, in seconds on any clock (the trial's
-        first frame is its zero); without it, ``steps`` frame intervals after the previous frame (> 1 when
-        frames were missed). Returns the change once seen, else None."""
+        (H, W, 3) uint8 RGB, or the frame's (H, W) grey). ``time_s``: when the frame was taken, in seconds
+        on any clock (the trial's first frame is its zero); without it, ``steps`` frame intervals after the
+        previous frame (> 1 when frames were missed). Returns the change once seen, else None."""
         if time_s is None:
             t = 0.0 if self.time_s is None else self.time_s + steps / self.fps
         else:

@@ -6,9 +6,8 @@ per-frame token once (one CNN pass per sensor, the wrench and joint MLPs) and ke
 then the transformer head runs on the current window. So the cost per frame is one flow pair and one CNN
 pass per sensor plus one head pass.
 
-**The head every k frames.** The head's pass grows with the window: on one CPU thread, about 5 ms for the
-demo's 25 frames and 15 ms for the paper's 200 (``benchmarks/results/detector.md``), which with the flow
-and the token passes leaves a 30 Hz loop no margin. With ``head_every=k`` a window's head is spread over k
+**The head every k frames.** The head's pass grows with the window, and with the paper's 200 frames it
+leaves a 30 Hz loop no margin (``benchmarks/results/detector_side_by_side.md``). With ``head_every=k`` a window's head is spread over k
 frames, whole encoder layers a frame (``embed_window_in_stages``): a new window starts as the last one
 finishes, so an estimate is ready every k frames and equals the one the whole head gives on its window.
 ``LayerEstimate.age`` says how many frames old that window is (k - 1 to 2k - 2); with k = 1 it is 0.
@@ -437,8 +436,8 @@ class LayerDetector:
 
     def _flows_of(self, greys: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Each sensor's flow of its new frame, the sensors' at once: the others' in a worker thread while
-        this one computes the first's (OpenCV lets go of the GIL), which halves the flow's time on two
-        cores (``benchmarks/results/detector_side_by_side.md``)."""
+        this one computes the first's (OpenCV lets go of the GIL), so that two cores share the flow
+        (``benchmarks/results/detector_side_by_side.md``)."""
         first, *others = self.sensors
         pending = {s: _flow_worker().submit(self._flow[s], greys[s]) for s in others}
         flows = {first: self._flow[first](greys[first])}
@@ -477,9 +476,8 @@ class LayerDetector:
         head has finished (its age in frames said), one step of the next window's head run meanwhile."""
         cfg = self.config
         span = cfg.window_span
-        if (
-            self._head is None
-        ):  # a window's head starts: the trial's first window as far as seen, or the latest
+        # A window's head starts: the trial's first window as far as seen, or the latest full one.
+        if self._head is None:
             tokens = list(self._tokens)
             picked = (
                 tokens[:: cfg.frame_stride] if self._frames <= span else tokens[-span :: cfg.frame_stride]

@@ -323,8 +323,8 @@ class LayerClassifierModel(nn.Module):
         if self.config.head == "transformer":
             x = x + self.pos_embed[:, : x.shape[1]]
             if self.config.attention_over == "time":
-                # A mask that masks nothing changes no value, but costs the encoder a slower path (a fifth
-                # of the 200-frame window's time on one CPU thread, benchmarks/bench_detector.py).
+                # A mask that masks nothing changes no value, but sends the encoder down a slower path
+                # (benchmarks/results/detector_side_by_side.md).
                 x = self.encoder(x, src_key_padding_mask=None if bool(valid.all()) else ~valid)
             else:
                 # The sequence is the batch: at frame t, window b attends to the windows valid at t. A frame
