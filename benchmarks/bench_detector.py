@@ -686,6 +686,7 @@ def main() -> None:
 
 def compare_with(args: argparse.Namespace) -> None:
     """``--baseline REF``: the live configurations of this tree and of REF side by side, in one run."""
+    side_by_side.baseline_commit(args.baseline)  # a wrong REF fails before a minute of simulating
     t_all = time.perf_counter()
     load_start = [round(x, 2) for x in os.getloadavg()]
     print(f"load average {load_start}; simulating a trial at {WIDTH}x{HEIGHT} ...", flush=True)

@@ -100,18 +100,27 @@ def save_observations(obs: list[dict], folder: Path, tactile: tuple[str, str]) -
         np.save(folder / f"{name}.npy", np.stack([o[key] for o in obs]))
 
 
-def baseline_tree(ref: str, into: Path) -> tuple[Path, str]:
-    """The package as it was at ``ref``, unpacked under ``into``; and the full commit."""
-    commit = subprocess.check_output(["git", "rev-parse", ref], cwd=ROOT, text=True).strip()
+def baseline_commit(ref: str) -> str:
+    """``ref``'s full commit, or an error that names it, before any work is done."""
+    found = subprocess.run(
+        ["git", "rev-parse", "--verify", f"{ref}^{{commit}}"], cwd=ROOT, capture_output=True, text=True
+    )
+    if found.returncode:
+        raise SystemExit(f"--baseline {ref}: no such commit in {ROOT} (give a commit, tag or branch).")
+    return found.stdout.strip()
+
+
+def baseline_tree(commit: str, into: Path) -> Path:
+    """The package as it was at ``commit``, unpacked under ``into``."""
     archive = subprocess.run(
         ["git", "archive", commit, "lerobot_densetact", "lerobot_robot_densetact.py"],
         cwd=ROOT,
         capture_output=True,
     )
     if archive.returncode:
-        raise SystemExit(f"git archive {ref}: {archive.stderr.decode().strip()}")
+        raise SystemExit(f"git archive {commit}: {archive.stderr.decode().strip()}")
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
-    return into, commit
+    return into
 
 
 class Detector:
@@ -153,7 +162,8 @@ def compare(obs: list[dict], tactile: tuple[str, str], ref: str, rounds: int, wa
     with tempfile.TemporaryDirectory(prefix="bench_detector_") as tmp:
         tmp = Path(tmp)
         save_observations(obs, tmp, tactile)
-        base, commit = baseline_tree(ref, tmp)
+        commit = baseline_commit(ref)
+        base = baseline_tree(commit, tmp)
         trees = {"this tree": ROOT, f"baseline {commit[:7]}": base}
         jobs = [
             (tree, name)
