@@ -113,6 +113,7 @@ def served(gate: Path, client: list[str], timeout: float) -> str:
         PolicyServerConfig,
         PolicyServerPolicy,
         policy_server_config,
+        run_policy_server,
     )
     from lerobot_densetact.robots.densetact_gripper import DenseTactGripperConfig
 
@@ -128,23 +129,9 @@ def served(gate: Path, client: list[str], timeout: float) -> str:
     )
     deployment = policy_server_config(config).path
     log_path = deployment.with_suffix(".log")
-    with log_path.open("w") as log:
-        server = subprocess.Popen(
-            [str(BIN / "lerobot-policy-server"), f"--config_path={deployment}"], stdout=log, stderr=log
-        )
-    try:
-        deadline = time.monotonic() + 300
-        while "Policy server ready" not in log_path.read_text():
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"lerobot-policy-server did not start:\n{log_path.read_text()[-4000:]}")
-            time.sleep(0.5)
+    with run_policy_server(deployment, log_path) as server:
         client_log = run([*client, f"--inference.endpoint={endpoint}"], timeout=timeout)
-        deadline = time.monotonic() + 60
-        while "Session released" not in log_path.read_text() and time.monotonic() < deadline:
-            time.sleep(0.5)
-    finally:
-        server.terminate()
-        server.wait(timeout=60)
+        server.wait_for("Session released", 60)
     return log_path.read_text() + client_log
 
 

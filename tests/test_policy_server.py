@@ -6,7 +6,6 @@ served, with LeRobot's reason: the layer classifier itself, and a policy whose p
 import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +13,7 @@ import pytest
 import torch
 from conftest import LAYER_SIZE, LAYER_TRIAL, free_port, layer_frame_batch
 
+from lerobot_densetact.cli.policy_server_config import run_policy_server
 from lerobot_densetact.constants import TACTILE_SENSORS
 from lerobot_densetact.errors import DenseTactError
 from lerobot_densetact.policies.layer_gate import LayerGateConfig, LayerGatePolicy, save_layer_gate
@@ -223,17 +223,7 @@ def test_lerobot_rollout_remote_runs_the_gate_served_by_lerobot_policy_server(ga
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     path = deployment(gate_folder, tmp_path / "server.yaml", endpoint)
     bin_dir = Path(sys.executable).parent
-    server_log = tmp_path / "server.log"
-    with server_log.open("w") as log:
-        server = subprocess.Popen(
-            [str(bin_dir / "lerobot-policy-server"), f"--config_path={path}"], stdout=log, stderr=log
-        )
-    try:
-        deadline = time.monotonic() + 180
-        while "Policy server ready" not in server_log.read_text():
-            assert server.poll() is None and time.monotonic() < deadline, server_log.read_text()[-4000:]
-            time.sleep(0.5)
-        ready_at = len(server_log.read_text())
+    with run_policy_server(path, tmp_path / "server.log", ready_timeout_s=180) as server:
         client = subprocess.run(
             [
                 str(bin_dir / "lerobot-rollout"),
@@ -257,14 +247,8 @@ def test_lerobot_rollout_remote_runs_the_gate_served_by_lerobot_policy_server(ga
         )
         client_log = client.stdout + client.stderr
         assert client.returncode == 0, client_log[-6000:]
-        deadline = time.monotonic() + 30
-        while "Session released" not in server_log.read_text()[ready_at:]:
-            assert time.monotonic() < deadline, server_log.read_text()[-4000:]
-            time.sleep(0.5)
-    finally:
-        server.terminate()
-        server.wait(timeout=60)
-    served = server_log.read_text()[ready_at:]
+        assert server.wait_for("Session released", 30), server.log()[-4000:]
+        served = server.log()
     assert "Remote rollout admitted" in client_log and "Duration limit reached" in client_log
     phases = [
         p for p in re.findall(r"layer_gate: tick \d+: (\w[\w ]*)", served) if not p.startswith("attempt")

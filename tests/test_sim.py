@@ -13,7 +13,14 @@ import pytest
 from lerobot_densetact.constants import MAX_LAYERS, OPEN_POSE_RAD
 from lerobot_densetact.protocol import RUB_TEST
 from lerobot_densetact.sim import MATERIALS, SimMotor, SimulatedTrial, World, simulate_trial
-from lerobot_densetact.sim.materials import REFERENCE_SPEED, SLIDE_SPEED, Friction, Stack, sample_params
+from lerobot_densetact.sim.materials import (
+    AREA_LOSS_AT_SLIP,
+    REFERENCE_SPEED,
+    SLIDE_SPEED,
+    Friction,
+    Stack,
+    sample_params,
+)
 from lerobot_densetact.sim.motor import RAD_PER_TICK, rad_to_ticks, ticks_to_rad
 from lerobot_densetact.sim.trial import PHASE_RUB
 
@@ -42,14 +49,14 @@ def _opening(trial: SimulatedTrial) -> float:
 def _rub(world: World, periods: float = 1.0, period_s: float = 4.0, close: float = -0.40) -> dict:
     """Grasp by position at ``close`` (a current-limited grasp of ~1.6 N), then the paper's distal rub.
 
-    Returns the chain's shear, the interfaces' summed slip rate and the normal force every 10 ms of the rub,
-    the slip events during it and the world.
+    Returns the chain's shear, the interfaces' summed slip rate, the normal force, the gels' partial-slip
+    gains and the interfaces' strengths every 10 ms of the rub, the slip events during it and the world.
     """
     _arm(world)
     for m, q in zip(world.motors, (close, 1.8, -close, -1.8), strict=True):
         m.goal_position = rad_to_ticks(q)
     world.step(2.0)
-    shear, slip, normal = [], [], []
+    shear, slip, normal, gain, strength = [], [], [], [], []
     events0 = world.slip_events
     for i in range(int(round(periods * period_s / 0.01))):
         off = 0.12 * math.sin(2 * math.pi * i * 0.01 / period_s)
@@ -59,10 +66,14 @@ def _rub(world: World, periods: float = 1.0, period_s: float = 4.0, close: float
         shear.append(world.shear_force)
         slip.append(world.slip_speed)
         normal.append(world.normal_force)
+        gain.append(world.partial_slip_gain)
+        strength.append([i.strength for i in world.stack.interfaces])
     return {
         "shear": np.array(shear),
         "slip": np.array(slip),
         "normal": np.array(normal),
+        "gain": np.array(gain),
+        "strength": np.array(strength),
         "events": world.slip_events - events0,
         "world": world,
     }
@@ -236,6 +247,60 @@ def test_every_interface_slips_by_its_own_law(rubs: dict) -> None:
         for i in w.stack.interfaces
     )
     assert law == pytest.approx(w.slip_speed, rel=0.05, abs=1e-9)
+
+
+def _cattaneo_mindlin_gain(r: np.ndarray) -> np.ndarray:
+    """A Hertz contact's tangential displacement over its linear value under a shear of ``r`` times mu P,
+    from the traction itself (Cattaneo 1938, Mindlin 1949): over mu p0, sqrt(1 - x^2) less sqrt(k^2 - x^2)
+    inside the stick radius k (radii over a), whose integral sets Q / (mu P) and so k; the
+    displacement grows as 1 - k^2. The contact area's loss under shear (AREA_LOSS_AT_SLIP r^2, Sahli et al.
+    2018) raises the compliance as 1/a."""
+    x = np.linspace(0.0, 1.0, 20001)
+
+    def load(k: float) -> float:  # Q / (mu P): 3 times the traction's moment, 1 when nothing sticks
+        q = np.sqrt(1.0 - x**2) - np.sqrt(np.clip(k**2 - x**2, 0.0, None))
+        return 3.0 * float(np.sum(0.5 * (q[1:] * x[1:] + q[:-1] * x[:-1]) * np.diff(x)))
+
+    out = []
+    for ri in np.atleast_1d(r):
+        lo, hi = 0.0, 1.0  # load falls from 1 to 0 as the stick radius k grows from 0 to a
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if load(mid) > ri else (lo, mid)
+        k = 0.5 * (lo + hi)
+        out.append(1.5 * (1.0 - k**2) / ri / math.sqrt(1.0 - AREA_LOSS_AT_SLIP * ri**2))
+    return np.array(out)
+
+
+def test_each_gel_slips_partially_by_the_friction_it_touches(rubs: dict) -> None:
+    # The sheets are 40-1600 times stiffer in plane than the gel at the contact's scale, so the slip annulus
+    # opens at each gel's own contact, whatever interface slides: the gel's local displacement is Mindlin's
+    # under the gel-on-sheet friction even where sheet on sheet takes the slip.
+    for material in ("cloth", "paper"):
+        for layers in (1, 2, 3):
+            for s in range(3):
+                run = rubs[material, layers, s]
+                f, n = np.abs(run["shear"]), run["normal"]
+                busy = f > 0.3 * f.max()  # away from the reversals, where r -> 0 is ill-conditioned
+                for side, k in ((0, 0), (1, layers)):
+                    r = np.minimum(f[busy] / (run["strength"][busy, k] * n[busy]), 0.999)
+                    expected = _cattaneo_mindlin_gain(r[::10])
+                    assert run["gain"][busy, side][::10] == pytest.approx(expected, rel=0.01), (
+                        material,
+                        layers,
+                    )
+    # Silk on silk (mu0 0.20) slides far below gel on silk (0.60): the gels stay near their linear
+    # compliance (r ~ 0.35, a gain near 1.07). The weakest interface's friction would put them at the onset
+    # of full slip (a gain of 1.5 and more), overstating the gels' motion.
+    for layers in (2, 3):
+        run = rubs["cloth", layers, 0]
+        f, n = np.abs(run["shear"]), run["normal"]
+        busy = f > 0.5 * f.max()
+        assert run["gain"][busy].mean() < 1.12
+        weakest = np.minimum(f[busy] / (run["strength"][busy].min(axis=1) * n[busy]), 0.999)
+        assert _cattaneo_mindlin_gain(weakest[::10]).mean() > 1.4
+    # One sheet slides on a gel: that gel's own annulus reaches the onset of full slip.
+    assert rubs["cloth", 1, 0]["gain"].max() > 1.5
 
 
 def test_stick_slip_comes_from_the_aged_contact() -> None:

@@ -23,6 +23,11 @@ policy can run beside the robot, the local ``lerobot-rollout`` gives it every fr
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -145,6 +150,53 @@ def summary(result: PolicyServerResult) -> str:
         f"--inference.deployment={result.deployment} --inference.endpoint={result.endpoint} "
         f"--inference.semantics={SEMANTICS} --robot.type=densetact_gripper --robot.port=<port> --fps=10"
     )
+
+
+@dataclass
+class RunningPolicyServer:
+    """A ``lerobot-policy-server`` started by :func:`run_policy_server`: what it logged since it was ready."""
+
+    process: subprocess.Popen
+    log_path: Path
+    ready_at: int
+
+    def log(self) -> str:
+        return self.log_path.read_text()[self.ready_at :]
+
+    def wait_for(self, text: str, timeout_s: float) -> bool:
+        """Whether the server logs ``text`` within ``timeout_s``: a session's end ("Session released") comes
+        a moment after its client exits."""
+        deadline = time.monotonic() + timeout_s
+        while text not in self.log():
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                return False
+            time.sleep(0.5)
+        return True
+
+
+@contextmanager
+def run_policy_server(
+    config_path: Path, log_path: Path, ready_timeout_s: float = 300
+) -> Iterator[RunningPolicyServer]:
+    """``lerobot-policy-server --config_path=config_path`` running for the block, its output in ``log_path``:
+    to try a deployment on one machine before a robot joins it. It loads the gate and imports LeRobot before
+    it listens, a minute on a loaded 2-core machine, so this waits for its ready line."""
+    server_bin = Path(sys.executable).parent / "lerobot-policy-server"
+    with Path(log_path).open("w") as log:
+        process = subprocess.Popen([str(server_bin), f"--config_path={config_path}"], stdout=log, stderr=log)
+    try:
+        deadline = time.monotonic() + ready_timeout_s
+        while "Policy server ready" not in (text := Path(log_path).read_text()):
+            if process.poll() is not None or time.monotonic() > deadline:
+                raise DenseTactError(
+                    f"lerobot-policy-server did not start within {ready_timeout_s:.0f} s "
+                    f"(exit code {process.poll()}); its log, {log_path}, ends:\n{text[-4000:]}"
+                )
+            time.sleep(0.5)
+        yield RunningPolicyServer(process, Path(log_path), len(text))
+    finally:
+        process.terminate()
+        process.wait(timeout=60)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -206,7 +206,7 @@ class TrialParams:
     """
 
     friction_common: float  # humidity / cleanliness: one factor for every interface of the trial
-    friction_interface: tuple[float, ...]  # one factor per interface position (MAX_LAYERS + 1)
+    friction_interface: tuple[float, ...]  # one factor per interface slot (MAX_LAYERS + 1; Stack.rebuild)
     memory_scale: tuple[float, ...]  # per interface, multiplies the rate-and-state memory length D_c
     gel_modulus_scale: tuple[float, float]  # left, right gel: temperature and viscoelastic history
     wrench_gain: tuple[float, ...]  # the calibrated wrench network's scale error, per axis (fx .. tz)
@@ -373,9 +373,12 @@ class Stack:
                 kind, nominal = "gel-material", m.on_gel
             else:
                 kind, nominal = "material-material", m.on_self
-            scale = p.friction_common * p.friction_interface[i]
+            # The right gel's contact keeps the last slot at every layer count, as the left gel's keeps the
+            # first: a layer more or less leaves both gels' own contacts with the draws they had.
+            slot = MAX_LAYERS if 0 < n == i else i
+            scale = p.friction_common * p.friction_interface[slot]
             friction = Friction(
-                mu0=nominal.mu0 * scale, a=nominal.a, b=nominal.b, dc_m=nominal.dc_m * p.memory_scale[i]
+                mu0=nominal.mu0 * scale, a=nominal.a, b=nominal.b, dc_m=nominal.dc_m * p.memory_scale[slot]
             )
             out.append(Interface(kind, friction))
         self.interfaces = out

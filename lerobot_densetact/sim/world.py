@@ -9,8 +9,9 @@ Mechanics, stepped at ``physics_hz`` (1 kHz by default):
   layers, so the contact radius grows with the normal force;
 * tangentially the contact is the series chain gel | layer 1 | ... | layer n | gel. The massless sheets carry
   one shear force F. The elastic part of the chain (each gel's whole-dome shear and bending, each layer's
-  shear, and the gels' local Mindlin compliance, which grows as F approaches the weakest interface's
-  strength: partial slip, with the contact area shrinking under shear) stores the relative drive motion
+  shear, and each gel's local Mindlin compliance, which grows as F approaches the strength of the
+  interface that gel touches: partial slip, with the contact area shrinking under shear) stores the relative
+  drive motion
   that the interfaces do not slip. Every interface slips at its own rate-and-state rate
   v_i(F) = 2 V* exp(-psi_i / a_i) sinh(F / (a_i N)), with its own aging state theta_i, so the sliding is
   shared among the interfaces by their own laws and a middle sheet can be dragged partway. Each tick solves
@@ -133,8 +134,10 @@ class World:
         self._requested_s = 0.0
         # Contact state.
         self._elastic_m = 0.0  # tangential elastic displacement stored in the chain
-        self._r_prev = 0.0  # the shear over the weakest interface's strength at the last tick
-        self._mindlin_gain = 1.0  # the gels' local displacement over its linear value (partial slip, area)
+        # each gel's (left, right) shear over the strength of the interface it touches, at the last tick
+        self._r_prev = (0.0, 0.0)
+        # each gel's local displacement over its linear value (partial slip, area loss), for the renderer
+        self._mindlin_gain = (1.0, 1.0)
         self._tilt0: tuple[float, float] | None = None  # the contact normal when the stack was gripped
         self._slip_speed = 0.0
         self._in_slip_event = False
@@ -177,6 +180,13 @@ class World:
     def shear_force(self) -> float:
         """The force the chain transmits tangentially (N, signed)."""
         return self._shear_n
+
+    @property
+    def partial_slip_gain(self) -> tuple[float, float]:
+        """Each gel's (left, right) local displacement over its linear value at the last tick: Mindlin's
+        partial slip under the friction of the interface that gel touches, and the contact area's loss under
+        shear. The renderer draws the gels' local shear with it."""
+        return self._mindlin_gain
 
     @property
     def slip_speed(self) -> float:
@@ -257,7 +267,7 @@ class World:
         f_t = f[0] * t[0] + f[1] * t[1]
         along = t[0] * ey[0] + t[1] * ey[1]
         c_loc, c_dome = (cl_l, cd_l) if i == 0 else (cl_r, cd_r)
-        c_loc *= self._mindlin_gain
+        c_loc *= self.partial_slip_gain[i]
         return {
             "normal_n": n_force if self._overlap_m > 0 else 0.0,
             "radius_m": a if self._overlap_m > 0 else 0.0,
@@ -362,6 +372,13 @@ class World:
         theta = [f.theta_s for f in ifs]
         slipped = [f.slip_m for f in ifs]
         theta_fresh = [d / REFERENCE_SPEED for d in dc]
+        # Each gel's partial slip follows the friction of the interface it touches (the first for the left
+        # gel, the last for the right; one gel-gel interface without layers): the sheets are 40-1600 times
+        # stiffer in plane than the gel at the contact's scale, so no annulus opens between two of them
+        # (docs/simulator.md). Each gel's share of the local compliance is fixed by the moduli: 1/G.
+        last_if = n_if - 1
+        w_loc_l = (1.0 / self._gel_g[0]) / (1.0 / self._gel_g[0] + 1.0 / self._gel_g[1])
+        w_loc_r = 1.0 - w_loc_l
         a_min = min(f.friction.a for f in ifs)
         a_max = max(f.friction.a for f in ifs)
         psi = [0.0] * n_if
@@ -375,7 +392,7 @@ class World:
         tilt0 = self._tilt0
         in_event = self._in_slip_event
         slide_time = 0.0
-        r_prev = self._r_prev
+        r_prev_l, r_prev_r = self._r_prev
         sin, cos, sqrt, tanh, exp, log, atan2 = (
             math.sin,
             math.cos,
@@ -435,10 +452,15 @@ class World:
                 # ---- friction chain: strengths from the states, then F by Newton on the implicit step
                 for k in rng_if:
                     psi[k] = mu0[k] + bb[k] * log(theta[k] * v_dc[k])
-                psi_w = min(psi)
-                mun = psi_w * nf  # the weakest interface's strength: where the slip annulus opens
-                cm *= 1.0 / sqrt(1.0 - area_loss * r_prev * r_prev)  # contact area shrinks under shear
-                cm15 = 1.5 * cm * mun
+                psi_w = min(psi)  # the chain as a whole carries no more than its weakest interface
+                mun_l = psi[0] * nf  # where each gel's slip annulus opens: the interface it touches
+                mun_r = psi[last_if] * nf
+                # each gel's contact area shrinks under its shear
+                cm_l = w_loc_l * cm / sqrt(1.0 - area_loss * r_prev_l * r_prev_l)
+                cm_r = w_loc_r * cm / sqrt(1.0 - area_loss * r_prev_r * r_prev_r)
+                cm_lin = cm_l + cm_r
+                cm15_l = 1.5 * cm_l * mun_l
+                cm15_r = 1.5 * cm_r * mun_r
                 inv_n = 1.0 / nf
                 x_target = elastic + v_rel * dt
                 # F is the root of x_elastic(F) + dt sum_i v_i(F) = x_target: both terms are odd and increasing,
@@ -449,25 +471,35 @@ class World:
                 # last shear, or from what the weakest interface can hold now if the normal force fell below it.
                 sx = 1.0 if x_target >= 0.0 else -1.0
                 big_x = x_target * sx
-                lo, hi = 0.0, big_x / (crest + cm)
+                lo, hi = 0.0, big_x / (crest + cm_lin)
                 f_cap = nf * (psi_w + 3.0 * a_max)
                 f = f_sh * sx
                 f = f if 0.0 < f < f_cap else min(f_cap, 0.5 * hi)
                 f = hi if f > hi else f
                 tol = 1e-4 * a_min * nf  # a ten-thousandth of an e-fold of the slip rates
                 vs = 0.0
-                r = 0.0
+                r_l = r_r = 0.0
                 if big_x > 0.0:
                     log_x = log(big_x)
                     for _it in range(60):
-                        r = f / mun
-                        if r < 0.999:
-                            q13 = (1.0 - r) ** (1.0 / 3.0)
-                            p_el = crest * f + cm15 * (1.0 - q13 * q13)
-                            dp = crest + cm / q13
+                        p_el = crest * f
+                        dp = crest
+                        r_l = f / mun_l
+                        if r_l < 0.999:
+                            q13 = (1.0 - r_l) ** (1.0 / 3.0)
+                            p_el += cm15_l * (1.0 - q13 * q13)
+                            dp += cm_l / q13
                         else:  # beyond the annulus' limit the local compliance stays at its last slope
-                            p_el = crest * f + cm15 * 0.99 + 10.0 * cm * (f - 0.999 * mun)
-                            dp = crest + 10.0 * cm
+                            p_el += cm15_l * 0.99 + 10.0 * cm_l * (f - 0.999 * mun_l)
+                            dp += 10.0 * cm_l
+                        r_r = f / mun_r
+                        if r_r < 0.999:
+                            q13 = (1.0 - r_r) ** (1.0 / 3.0)
+                            p_el += cm15_r * (1.0 - q13 * q13)
+                            dp += cm_r / q13
+                        else:
+                            p_el += cm15_r * 0.99 + 10.0 * cm_r * (f - 0.999 * mun_r)
+                            dp += 10.0 * cm_r
                         vs = 0.0
                         for k in rng_if:
                             zk = (f * inv_n - psi[k]) * inv_a[k]
@@ -503,7 +535,8 @@ class World:
                 vs *= sx
                 f_sh = F
                 elastic = x_target - dt * vs
-                r_prev = r if 0.0 < r < 1.0 else (1.0 if r >= 1.0 else 0.0)
+                r_prev_l = r_l if 0.0 < r_l < 1.0 else (1.0 if r_l >= 1.0 else 0.0)
+                r_prev_r = r_r if 0.0 < r_r < 1.0 else (1.0 if r_r >= 1.0 else 0.0)
                 vs_abs = 0.0
                 for k in rng_if:
                     v = vel[k]
@@ -548,7 +581,7 @@ class World:
             else:
                 nf = f_sh = 0.0
                 elastic = 0.0
-                r_prev = 0.0
+                r_prev_l = r_prev_r = 0.0
                 vs_abs = 0.0
                 in_event = False
                 tilt0 = None
@@ -603,19 +636,21 @@ class World:
         for k, f in enumerate(ifs):
             f.theta_s = theta[k]
             f.slip_m = slipped[k]
+        gains = [1.0, 1.0]
         if nf > 0.0 and f_sh != 0.0:
-            # the gels' local displacement over its linear value, for the renderer (once per call)
-            r = min(abs(f_sh) / (max(min(psi), 1e-6) * nf), 0.999)
-            gain = 1.5 / r * (1.0 - (1.0 - r) ** (2.0 / 3.0)) / math.sqrt(1.0 - AREA_LOSS_AT_SLIP * r * r)
-        else:
-            gain = 1.0
-        self._mindlin_gain = gain
+            # each gel's local displacement over its linear value, for the renderer (once per call)
+            for side, k in enumerate((0, n_if - 1)):
+                r = min(abs(f_sh) / (max(psi[k], 1e-6) * nf), 0.999)
+                gains[side] = (
+                    1.5 / r * (1.0 - (1.0 - r) ** (2.0 / 3.0)) / math.sqrt(1.0 - AREA_LOSS_AT_SLIP * r * r)
+                )
+        self._mindlin_gain = (gains[0], gains[1])
         self._elastic_m = elastic
         self._shear_n = f_sh
         self._normal_n = nf
         self._overlap_m = overlap
         self._slip_speed = vs_abs
-        self._r_prev = r_prev
+        self._r_prev = (r_prev_l, r_prev_r)
         self._in_slip_event = in_event
         self._tilt0 = tilt0
         self.slide_time_s += slide_time
