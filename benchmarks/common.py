@@ -36,15 +36,36 @@ REAL = REAL_DIR / "run_2_raw.avi"  # the camera's own stream (run_2.avi: after t
 # ---- provenance ---------------------------------------------------------------------------------------
 
 
+def portable(path: str) -> str:
+    """``path`` as a reader of the results types it from the repository root: inside the repository
+    relative to it; elsewhere (a data or scratch folder of the machine that ran it) under ``data/``, as
+    docs/ name the datasets, or from ``outputs/`` on for another checkout's outputs."""
+    p = Path(path)
+    if not p.is_absolute():
+        return path
+    if p.is_relative_to(ROOT):
+        return str(p.relative_to(ROOT))
+    parts = p.parts[1:]
+    if "outputs" in parts:
+        return str(Path(*parts[parts.index("outputs") :]))
+    if "data" in parts[:-1]:
+        return str(Path(*parts[parts.index("data") :]))
+    return str(Path("data", *parts[min(2, len(parts) - 1) :]))
+
+
+def _portable_arg(arg: str) -> str:
+    flag, eq, value = arg.partition("=")
+    return f"{flag}={portable(value)}" if eq and flag.startswith("-") else portable(arg)
+
+
 def provenance() -> dict[str, str]:
-    """This process's command line, as typed from the repository root, and the commit checked out."""
-    script = Path(sys.argv[0]).resolve()
-    if script.is_relative_to(ROOT):
-        script = script.relative_to(ROOT)
+    """This process's command line, as typed from the repository root (paths as :func:`portable` writes
+    them), and the commit checked out."""
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
     ).stdout.strip()
-    return {"command": shlex.join(["python", str(script), *sys.argv[1:]]), "commit": commit or "unknown"}
+    args = [portable(str(Path(sys.argv[0]).resolve())), *map(_portable_arg, sys.argv[1:])]
+    return {"command": shlex.join(["python", *args]), "commit": commit or "unknown"}
 
 
 def written_by(commands: Sequence[Mapping[str, str]]) -> list[str]:

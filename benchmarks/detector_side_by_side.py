@@ -39,10 +39,11 @@ def child(config: dict, observations_dir: str) -> None:
     """One detector of the tree on ``sys.path``, serving the parent over stdin/stdout: a line with a frame
     index streams that frame and answers its ms, estimate and age; "reset" starts the trial again; "end"
     answers the process's memory and exits."""
-    import bench_detector as bd
     import cv2
+    import detector_inputs as di
     import torch
 
+    from lerobot_densetact.constants import STATE_FEATURES, TACTILE_LEFT, TACTILE_RIGHT
     from lerobot_densetact.detector.layer_detector import LayerDetector
 
     torch.set_num_threads(1)
@@ -51,10 +52,10 @@ def child(config: dict, observations_dir: str) -> None:
     names = [str(n) for n in np.load(folder / "names.npy")]
     scalars = np.load(folder / "scalars.npy")
     left, right = (np.load(folder / f"{s}.npy", mmap_mode="r") for s in ("left", "right"))
-    state = scalars[:, [names.index(k) for k in bd.STATE_FEATURES]].astype(np.float32)
-    n_frames, stride = bd.WINDOWS[config["window"]]
-    policy, pre = bd.build_policy(n_frames, stride, state.mean(0), state.std(0))
-    policy.config.flow_info = bd.flow_info(METHOD)
+    state = scalars[:, [names.index(k) for k in STATE_FEATURES]].astype(np.float32)
+    n_frames, stride = di.WINDOWS[config["window"]]
+    policy, pre = di.build_policy(n_frames, stride, state.mean(0), state.std(0))
+    policy.config.flow_info = di.flow_info(METHOD)
     kwargs = {}
     if config["head_every"] != 1:
         if "head_every" not in inspect.signature(LayerDetector).parameters:
@@ -74,8 +75,8 @@ def child(config: dict, observations_dir: str) -> None:
             return
         i = int(command)
         observation = dict(zip(names, map(float, scalars[i]), strict=True))
-        observation[bd.TACTILE_LEFT] = np.array(left[i])  # in memory, as a camera's frame is
-        observation[bd.TACTILE_RIGHT] = np.array(right[i])
+        observation[TACTILE_LEFT] = np.array(left[i])  # in memory, as a camera's frame is
+        observation[TACTILE_RIGHT] = np.array(right[i])
         t = time.perf_counter()
         estimate = detector.update(observation)
         ms = (time.perf_counter() - t) * 1e3
