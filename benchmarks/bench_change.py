@@ -57,6 +57,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from common import provenance
 
 from lerobot_densetact.detector.change import (
     CALIBRATIONS,
@@ -410,10 +411,7 @@ def main() -> None:
     print(f"ran in {time.time() - t_start:.0f} s", flush=True)
 
     report: dict = {
-        "command": " ".join(["bench_change.py", *sys.argv[1:]]),
-        "commit": subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=RESULTS.parent
-        ).stdout.strip(),
+        **provenance(),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",
         "load_average_start": [round(v, 2) for v in load0],
         "within_s": WITHIN_S,
@@ -476,7 +474,7 @@ def main() -> None:
     lines = [
         "# Change detection: a sheet pulled out mid-rub, lockstep, live and recorded",
         "",
-        f"Written by `benchmarks/bench_change.py` (`{report['command']}`) at commit {report['commit']}, "
+        f"Written by `{report['command']}` at commit {report['commit']}, "
         f"{report['seconds']:.0f} s on "
         f"{report['machine']} (load average {load0[0]:.1f} at the start). The paper's protocol on the "
         f"simulated gripper, frames at {WIDTH}x{HEIGHT}, {FPS:g} Hz. {calibrated_on}; tested on "
