@@ -372,6 +372,8 @@ def main() -> None:
         "--test-seed-shift", type=int, default=0, help="added to the test seeds' bases: a fresh test set"
     )
     args = parser.parse_args()
+    if args.frames_dir:
+        Path(args.frames_dir).mkdir(parents=True, exist_ok=True)
     materials = args.materials.split(",")
     calibrate, test = args.calibrate.split(","), [w for w in args.test.split(",") if w]
     t_start, load0 = time.time(), os.getloadavg()

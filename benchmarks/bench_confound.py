@@ -20,11 +20,12 @@ For each: the model (``--runs``), the static-grasp kNN and the pre-contact probe
 the stack). A model that has learned the stack scores the same on both recordings; one that has learned
 the drift loses accuracy on the interleaved one, and the probe beats chance on the blocked one.
 
-Simulated, the two recordings are made by ``densetact simulate --order=blocked|interleaved --drift=...``
-(the drift: ``sim.materials.SessionDrift``) with different seeds, so no trial is in both, then prepared:
+Simulated, the two recordings are made by ``densetact simulate --order=blocked|interleaved --drift=...
+--sessions=...`` (the drift: ``sim.materials.SessionDrift``; the sessions: ``sim.materials.SessionParams``)
+with different seeds, so no trial is in both, then prepared:
 
     .venv/bin/python benchmarks/bench_confound.py --simulate data/confound --episodes-per-class 30 \\
-        [--drift 1.0] [--runs default] [--split-seeds 3] [--out benchmarks/results/accuracy_confound]
+        [--drift 1.0] [--sessions 0] [--runs default] [--split-seeds 3] [--out benchmarks/results/accuracy_confound]
 
 With real data, the check needs no second gripper: record a few trials of each class interleaved (a
 ``lerobot-record`` session whose ``--dataset.single_task`` changes every episode), prepare both, and run
@@ -64,6 +65,7 @@ def record(root: Path, order: str, seed: int, args) -> Path:
         f"--seed={seed}",
         f"--order={order}",
         f"--drift={args.drift}",
+        f"--sessions={args.sessions}",
         f"--width={args.width}",
         f"--height={args.height}",
         f"--dataset.repo_id=local/confound_{order}",
@@ -128,6 +130,12 @@ def main() -> None:
     parser.add_argument("--material", default="cloth")
     parser.add_argument("--episodes-per-class", type=int, default=30)
     parser.add_argument("--drift", type=float, default=1.0, help="multiple of the nominal session drift")
+    parser.add_argument(
+        "--sessions",
+        type=int,
+        default=0,
+        help="recording sessions each recording is cut into (densetact simulate --sessions; 0: none)",
+    )
     parser.add_argument("--seed", type=int, default=21, help="the blocked session's; the interleaved: +1")
     parser.add_argument("--workers", type=int, default=None, help="processes for simulate and prepare")
     parser.add_argument("--width", type=int, default=128)
@@ -164,6 +172,7 @@ def main() -> None:
             "interleaved": where(interleaved) if interleaved else None,
         },
         "drift": args.drift if args.simulate else None,
+        "sessions": args.sessions if args.simulate else None,
         "window": WINDOW,
         "rows": {},
     }

@@ -13,6 +13,7 @@ from lerobot_densetact.cli.simulate import (
     run_settings,
     session_positions,
     simulate,
+    trial_sessions,
 )
 from lerobot_densetact.constants import RECORDED_STATE_FEATURES, STATE_FEATURES
 from lerobot_densetact.errors import DenseTactError
@@ -21,10 +22,12 @@ from lerobot_densetact.eval.metrics import pair_accuracy, pair_correct
 from lerobot_densetact.sim import World
 from lerobot_densetact.sim.materials import (
     SESSION_DRIFT,
+    SESSION_FIELDS,
     WRENCH_BIAS_FRACTION,
     WRENCH_RANGE,
     drift_params,
     sample_params,
+    sample_session,
 )
 from lerobot_densetact.teleoperators.densetact_rub import DenseTactRubConfig
 
@@ -54,6 +57,26 @@ def test_a_world_late_in_a_drifting_session_draws_the_drifted_parameters():
     assert late.params == drift_params(plain.params, 0.5) != plain.params
 
 
+def test_a_session_shares_its_nuisance_draws_and_each_trial_keeps_its_own():
+    session = sample_session(99)
+    a, b = sample_params(1, session), sample_params(2, session)
+    for name in set(SESSION_FIELDS) - {"gel_modulus_scale"}:
+        assert getattr(a, name) == getattr(b, name) == getattr(session, name), name
+    # The gels' modulus wanders a little from trial to trial within the session (WITHIN_SESSION_MODULUS).
+    for trial in (a, b):
+        ratio = np.divide(trial.gel_modulus_scale, session.gel_modulus_scale)
+        assert np.all(np.abs(ratio - 1) < 0.05) and not np.all(ratio == 1)
+    assert a.gel_modulus_scale != b.gel_modulus_scale
+    # The trial's own draws are the ones it has in a session of its own.
+    alone = sample_params(1)
+    assert sample_params(1, None) == alone
+    for name in ("friction_interface", "memory_scale", "placement_m", "noise_seed"):
+        assert getattr(a, name) == getattr(alone, name) != getattr(b, name), name
+    # Sessions differ as trials of sessions of their own do: another session, other draws.
+    assert sample_session(98).gel_modulus_scale != session.gel_modulus_scale
+    assert World("cloth", 2, 1, width=64, height=48, session=session).params == a
+
+
 def config(**kw) -> SimulateConfig:
     return SimulateConfig(layers=[0, 1, 2], episodes_per_class=2, **kw)
 
@@ -72,11 +95,28 @@ def test_blocked_and_interleaved_orders_and_the_drift_across_them():
         config(order="shuffled")
 
 
+def test_sessions_cut_the_recording_order_and_each_drifts_on_its_own():
+    # Blocked, the classes fall into different sessions: a session's conditions follow the label.
+    assert trial_sessions(config(sessions=2)) == {
+        (0, 0): 0, (0, 1): 0, (1, 0): 0, (1, 1): 1, (2, 0): 1, (2, 1): 1
+    }  # fmt: skip
+    # Interleaved, every session holds every class.
+    sessions = trial_sessions(config(order="interleaved", sessions=2))
+    assert {k for (k, _), s in sessions.items() if s == 0} == {k for (k, _), s in sessions.items() if s == 1}
+    positions = session_positions(config(sessions=2, drift=2.0))
+    assert [positions[t] for t in recording_order(config())] == [-1.0, 0.0, 1.0, -1.0, 0.0, 1.0]
+    assert len(set(trial_sessions(config()).values())) == 6  # without --sessions, each trial its own
+    assert run_settings(config(sessions=3))["sessions"] == 3
+    for bad in (-1, 7):
+        with pytest.raises(DenseTactError, match="--sessions"):
+            config(sessions=bad)
+
+
 @pytest.mark.slow
 def test_simulate_records_the_interleaved_order_with_its_drift(tmp_path):
     short = DenseTactRubConfig(idle_s=0.5, close_steps=20, rub_periods=1, release_s=0.2)
 
-    def record(name: str, drift: float):
+    def record(name: str, drift: float, sessions: int = 0):
         root = tmp_path / name
         cfg = SimulateConfig(
             dataset=SimulateDatasetConfig(
@@ -90,6 +130,7 @@ def test_simulate_records_the_interleaved_order_with_its_drift(tmp_path):
             num_workers=1,
             order="interleaved",
             drift=drift,
+            sessions=sessions,
         )
         return simulate(cfg), session_positions(cfg), recording_order(cfg)
 
@@ -109,6 +150,19 @@ def test_simulate_records_the_interleaved_order_with_its_drift(tmp_path):
         positions[t] * SESSION_DRIFT.wrench_bias * WRENCH_BIAS_FRACTION * WRENCH_RANGE[2] for t in order
     ]
     np.testing.assert_allclose(np.subtract(*shifts), expected, atol=1e-4)
+
+    # In two sessions (the first two trials recorded, then the last two) the lighting and the cameras'
+    # gain are the session's: before contact, the two frames of a session match to the sensor's noise, and
+    # the sessions' do not.
+    sessioned, _, _ = record("sessions", 0.0, sessions=2)
+    episode = np.asarray(sessioned.hf_dataset["episode_index"])
+    first = [
+        float(np.mean([sessioned[int(i)]["observation.images.tactile_left"].numpy() for i in idx]) * 255)
+        for idx in (np.flatnonzero(episode == e)[:3] for e in range(4))
+    ]
+    within = max(abs(first[0] - first[1]), abs(first[2] - first[3]))  # the noise's, about 0.01 of 255
+    between = abs(first[0] + first[1] - first[2] - first[3]) / 2  # the sessions' exposure and LEDs
+    assert within < 0.05 < 0.1 < between, first
 
 
 def probe_data(rng, shift: float, n: int):

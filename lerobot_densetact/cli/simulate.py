@@ -14,8 +14,10 @@ merges them and records the trials that are missing, with the seeds an uninterru
 The parts folder, the manifest and the merge are :mod:`lerobot_densetact.data.simulated`.
 
 The trials are recorded class by class (``--order=blocked``, as a person does) or taking turns
-(``--order=interleaved``); with ``--drift`` the sensors drift over the session as the trials go by
-(``sim.materials.SessionDrift``), for the confound probe (``benchmarks/bench_confound.py``).
+(``--order=interleaved``), in ``--sessions`` recording sessions that cut that order into runs of trials
+sharing a lab temperature, lighting and camera gain (``sim.materials.SessionParams``); with ``--drift`` the
+sensors drift within a session as its trials go by (``sim.materials.SessionDrift``). Which classes share a
+session is the recording order's, as for the confound probe (``benchmarks/bench_confound.py``).
 """
 
 import contextlib
@@ -65,7 +67,8 @@ from lerobot_densetact.robots.densetact_gripper import (
     DenseTactSimConfig,
 )
 from lerobot_densetact.sim import MATERIALS
-from lerobot_densetact.sim.session import trial_seed
+from lerobot_densetact.sim.materials import sample_session
+from lerobot_densetact.sim.session import session_seed, trial_seed
 from lerobot_densetact.teleoperators.densetact_rub import DenseTactRub, DenseTactRubConfig
 
 logger = logging.getLogger(__name__)
@@ -110,7 +113,8 @@ class SimulateConfig:
     layers: list[int] = field(default_factory=lambda: [0, 1, 2, 3])
     # Trials recorded per layer count.
     episodes_per_class: int = 8
-    # Seed of the session: each trial's seed is derived from it and the trial alone (sim.session.trial_seed).
+    # Seed of the run: each trial's seed is derived from it and the trial alone (sim.session.trial_seed), and
+    # each recording session's from it and the session (sim.session.session_seed).
     seed: int = 0
     # Tactile image width (px). The real sensor gives 1024x768; flow is always expressed at that scale.
     width: int = 1024
@@ -129,11 +133,18 @@ class SimulateConfig:
     teleop: DenseTactRubConfig = field(default_factory=DenseTactRubConfig)
     # The order in which the trials are recorded, and so the episodes' order: "blocked" (every trial of 0
     # layers, then of 1, ...: how a person records class by class, as the paper did) or "interleaved" (the
-    # classes take turns). It matters only with a drift.
+    # classes take turns). It decides which classes share a recording session (--sessions) and a drift.
     order: str = "blocked"
+    # Recording sessions the trials are cut into, in recording order, as equal as they divide: a session's
+    # trials share its gels' modulus (the lab's temperature, within 1 % of each other), friction's humidity
+    # factor, lighting, camera gain and the wrench network's error (sim.materials.SessionParams), which
+    # differ between sessions as between trials of sessions of their own. 0: every trial is a session of
+    # its own, and a --drift runs over the whole recording.
+    sessions: int = 0
     # The recording session's slow drift of the sensors' nuisance parameters (gel temperature, LED output,
     # the wrench network's offsets, humidity; `sim.materials.SessionDrift`), as a multiple of its nominal
-    # size, from the first trial recorded to the last. 0: every trial draws them independently.
+    # size, from the first trial recorded to the last of each session (of the whole recording without
+    # --sessions). 0: none.
     drift: float = 0.0
     # Replace an existing dataset at --dataset.root instead of refusing to touch it.
     overwrite: bool = False
@@ -165,6 +176,12 @@ class SimulateConfig:
             )
         if self.order not in ORDERS:
             raise DenseTactError(f"Unknown --order={self.order!r}; give one of {list(ORDERS)}.")
+        n_trials = len(self.layers) * self.episodes_per_class
+        if not 0 <= self.sessions <= n_trials:
+            raise DenseTactError(
+                f"--sessions must be from 0 (every trial a session of its own) to the {n_trials} trials, "
+                f"got {self.sessions}."
+            )
         if not math.isfinite(self.drift):
             raise DenseTactError(f"--drift must be a finite number, got {self.drift}.")
         if self.width <= 0 or self.height <= 0 or self.fps <= 0:
@@ -247,12 +264,28 @@ def recording_order(cfg: SimulateConfig) -> list[TrialKey]:
     return [(k, e) for k in cfg.layers for e in range(cfg.episodes_per_class)]
 
 
-def session_positions(cfg: SimulateConfig) -> dict[TrialKey, float]:
-    """Each trial's place in the drifting session, scaled by ``cfg.drift`` (``sim.World``'s
-    ``session_position``): from -drift/2 for the first trial recorded to +drift/2 for the last."""
+def trial_sessions(cfg: SimulateConfig) -> dict[TrialKey, int]:
+    """Each trial's recording session, 0 to ``cfg.sessions - 1``: the recording order cut into runs as equal
+    as they divide (without sessions, every trial is a session of its own)."""
     order = recording_order(cfg)
-    span = max(len(order) - 1, 1)
-    return {trial: cfg.drift * (i / span - 0.5) for i, trial in enumerate(order)}
+    n = cfg.sessions or len(order)
+    return {trial: i * n // len(order) for i, trial in enumerate(order)}
+
+
+def session_positions(cfg: SimulateConfig) -> dict[TrialKey, float]:
+    """Each trial's place in its drifting session, scaled by ``cfg.drift`` (``sim.World``'s
+    ``session_position``): from -drift/2 for the session's first trial recorded to +drift/2 for its last;
+    without ``cfg.sessions`` the whole recording is the drifting session."""
+    order = recording_order(cfg)
+    sessions = trial_sessions(cfg) if cfg.sessions else dict.fromkeys(order, 0)
+    runs: dict[int, list[TrialKey]] = {}
+    for trial in order:
+        runs.setdefault(sessions[trial], []).append(trial)
+    return {
+        trial: cfg.drift * (i / max(len(run) - 1, 1) - 0.5)
+        for run in runs.values()
+        for i, trial in enumerate(run)
+    }
 
 
 def run_settings(cfg: SimulateConfig) -> dict:
@@ -270,9 +303,10 @@ def run_settings(cfg: SimulateConfig) -> dict:
         "dataset": {"video": cfg.dataset.video, "rgb_encoder": dataclasses.asdict(cfg.dataset.rgb_encoder)},
         "order": cfg.order,
         "drift": cfg.drift,
+        "sessions": cfg.sessions,
     }
-    if cfg.drift:
-        # A trial's drift depends on its place among all the trials: more of them would move every one.
+    if cfg.drift or cfg.sessions:
+        # A trial's drift and session depend on its place among all the trials: more would move every one.
         settings |= {"layers": list(cfg.layers), "episodes_per_class": cfg.episodes_per_class}
     return json.loads(json.dumps(settings, default=str))
 
@@ -314,6 +348,7 @@ def record_trials(
     )
     frames_per_trial = math.ceil(cfg.teleop.trial_s * cfg.fps - 1e-9)
     positions = session_positions(cfg)
+    sessions = trial_sessions(cfg)
     robot.connect()
     teleop.connect()
     try:
@@ -339,6 +374,11 @@ def record_trials(
                     layers,
                     trial_seed(cfg.seed, cfg.material, layers, episode),
                     session_position=positions[(layers, episode)],
+                    session=(
+                        sample_session(session_seed(cfg.seed, cfg.material, sessions[(layers, episode)]))
+                        if cfg.sessions
+                        else None
+                    ),
                 )
                 teleop.start_trial()
                 for _ in range(frames_per_trial):

@@ -25,8 +25,8 @@ MANIFEST = "densetact_simulate.json"
 # In the parts folder: the settings of the run that writes it, checked by `--resume=true`.
 RUN_FILE = "run.json"
 # LeRobot's aggregation appends each trial to the open data file by reading and rewriting it whole, so a
-# merge costs (trials) x (file size): with LeRobot's 100 MB files, 7 of the 18 minutes of 160 image-holding
-# trials at 128x96 (7.5 MB a trial). Files of a few trials keep the merge linear in the trials.
+# merge costs (trials) x (file size), quadratic in the trials with LeRobot's 100 MB files. Files of a few
+# trials keep the merge linear in the trials (docs/classifier.md, the 160-trial dataset's timing).
 MERGE_DATA_FILE_MB = 20
 _TRIAL_DIR = re.compile(r"trial_L(\d+)_E(\d+)$")
 TrialKey = tuple[int, int]  # (layers, episode): with the run's seed and material, all that makes a trial

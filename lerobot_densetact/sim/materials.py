@@ -234,8 +234,53 @@ WRENCH_NOISE_FRACTION = 0.04 / 11.0
 N_LEDS = 6  # five LEDs and the centre's diffuse glow (see render.LEDS)
 
 
-def sample_params(seed: int) -> TrialParams:
-    """Draw one trial's random physical parameters from ``seed``.
+# Within one session the gels' modulus still moves from trial to trial: the room's temperature wanders and
+# each squeeze leaves its viscoelastic history. At silicone's ~1 % per degC, 1 % is about 1 degC of
+# wandering within a session; no measurement of it is on record, so benchmarks/bench_sessions.py reports how
+# the 2 vs 3 contrast depends on it instead of resting on this value.
+WITHIN_SESSION_MODULUS = 0.01
+
+
+@dataclass(frozen=True)
+class SessionParams:
+    """What the trials of one recording session share (:func:`sample_session`): the lab's temperature (hence
+    the gels' modulus), its humidity and the surfaces' cleanliness (the friction's common factor), the
+    lighting and the cameras' gain, and the wrench network's calibration error."""
+
+    friction_common: float
+    gel_modulus_scale: tuple[float, float]
+    wrench_gain: tuple[float, ...]
+    wrench_bias: tuple[float, ...]
+    led_gain: tuple[tuple[float, ...], tuple[float, ...]]
+    exposure: tuple[float, float]
+    noise_dn: tuple[float, float]
+    # How far each trial's gel modulus wanders from the session's (log-normal sigma).
+    within_session_modulus: float = WITHIN_SESSION_MODULUS
+
+
+# The trial's parameters a session shares.
+SESSION_FIELDS = (
+    "friction_common",
+    "gel_modulus_scale",
+    "wrench_gain",
+    "wrench_bias",
+    "led_gain",
+    "exposure",
+    "noise_dn",
+)
+
+
+def sample_session(seed: int) -> SessionParams:
+    """One recording session's shared parameters, from ``seed``: those a trial of its own session draws
+    from that seed, so they vary between sessions as they vary between such trials."""
+    params = sample_params(seed)
+    return SessionParams(**{k: getattr(params, k) for k in SESSION_FIELDS})
+
+
+def sample_params(seed: int, session: SessionParams | None = None) -> TrialParams:
+    """Draw one trial's random physical parameters from ``seed``: with ``session``, the session's shared
+    ones (:class:`SessionParams`, each gel's modulus wandering by the session's ``within_session_modulus``),
+    else every one of its own (a session of one trial).
 
     Ranges and their reasons:
 
@@ -255,9 +300,15 @@ def sample_params(seed: int) -> TrialParams:
       fed into the gripper, wrinkles).
     * LEDs: +-6 % per LED (log-normal; LED current and temperature), +-4 % overall exposure.
     * sensor noise: 1.5 to 3 counts (8-bit) of Gaussian noise, a typical small USB camera at low gain.
+
+    A session (:class:`SessionParams`) shares the friction's common factor, the gels' modulus, the wrench
+    estimate's gain and offset, the LEDs, the exposure and the noise level; each trial draws the rest (the
+    friction and memory of each interface, the placement, the frames' noise).
     """
     rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0xD7,)))
     n_if = MAX_LAYERS + 1
+    # The draws keep the order they had before sessions existed, so a trial of its own session is the
+    # trial it was.
     friction_common = float(np.exp(rng.normal(0.0, 0.10)))
     friction_interface = tuple(float(v) for v in np.exp(rng.normal(0.0, 0.10, n_if)))
     memory_scale = tuple(float(v) for v in np.exp(rng.normal(0.0, 0.30, n_if)))
@@ -270,7 +321,7 @@ def sample_params(seed: int) -> TrialParams:
     exposure = tuple(float(v) for v in rng.normal(1.0, 0.04, 2))
     noise_dn = tuple(float(v) for v in rng.uniform(1.5, 3.0, 2))
     noise_seed = int(rng.integers(0, 2**31 - 1))
-    return TrialParams(
+    params = TrialParams(
         friction_common=friction_common,
         friction_interface=friction_interface,
         memory_scale=memory_scale,
@@ -284,6 +335,14 @@ def sample_params(seed: int) -> TrialParams:
         noise_dn=noise_dn,  # type: ignore[arg-type]
         noise_seed=noise_seed,
     )
+    if session is None:
+        return params
+    wander = np.exp(rng.normal(0.0, session.within_session_modulus, 2))
+    shared = {k: getattr(session, k) for k in SESSION_FIELDS}
+    shared["gel_modulus_scale"] = tuple(
+        float(v * w) for v, w in zip(session.gel_modulus_scale, wander, strict=True)
+    )
+    return replace(params, **shared)
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ from lerobot_densetact.recording import current_record_loop_call
 
 from . import faults
 from .driver_timing import fit_driver_timing
+from .materials import SessionParams
 from .virtual_dynamixel import VirtualDynamixelBus, leave_realtime_scheduling
 from .world import World
 
@@ -45,6 +46,12 @@ _SIDES = {TACTILE_LEFT: "left", TACTILE_RIGHT: "right"}
 def trial_seed(seed: int, material: str, layers: int, episode: int) -> int:
     """A seed per trial, so that each trial draws its own friction, placement and lighting."""
     entropy = [seed, layers, episode, sum(ord(c) for c in material)]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+
+
+def session_seed(seed: int, material: str, session: int) -> int:
+    """A seed per recording session (``densetact simulate --sessions``), apart from every trial's."""
+    entropy = [seed, session, sum(ord(c) for c in material), 0x5E55]
     return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
@@ -176,10 +183,17 @@ class SimSession:
             self.sync()
             time.sleep(period_s)
 
-    def new_trial(self, material: str, layers: int, seed: int, session_position: float = 0.0) -> None:
+    def new_trial(
+        self,
+        material: str,
+        layers: int,
+        seed: int,
+        session_position: float = 0.0,
+        session: SessionParams | None = None,
+    ) -> None:
         """Put a fresh stack in the gripper (a new trial), keeping the motors' configuration, as a person
-        re-placing the cloth between episodes would; ``session_position`` is the trial's place in a drifting
-        recording session (``World``)."""
+        re-placing the cloth between episodes would; ``session`` is what the trial shares with the others of
+        its recording session and ``session_position`` its place in it, drifting (``World``)."""
         with self.lock:
             old = self.world
             self.world = World(
@@ -190,6 +204,7 @@ class SimSession:
                 height=self.height,
                 physics_hz=self.physics_hz,
                 session_position=session_position,
+                session=session,
             )
             self._world_t0 = self.now()
             self.removed, self.removed_at_clock_s = False, None

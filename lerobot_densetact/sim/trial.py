@@ -9,9 +9,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..protocol import PAPER, TrialProtocol
-from .materials import Material, TrialParams
+from .checks import check_positive
+from .materials import Material, SessionParams, TrialParams
 from .motor import MODE_CURRENT_POSITION, RAD_PER_TICK, rad_to_ticks
-from .world import World, check_positive
+from .world import World
 
 # Phases of a trial, as recorded in ``SimulatedTrial.phase`` ("rest" is the hold after the rub, "opening" the
 # release and the hold open after it).
@@ -99,6 +100,7 @@ def simulate_trial(
     open_s: float | None = None,
     hold_open_s: float | None = None,
     remove_layer_at_s: float | None = None,
+    session: SessionParams | None = None,
 ) -> SimulatedTrial:
     """Run one trial of ``protocol`` (:data:`~lerobot_densetact.protocol.PAPER` by default).
 
@@ -125,6 +127,7 @@ def simulate_trial(
     ``remove_layer_at_s`` pulls one sheet out of the stack (:meth:`World.remove_layer`) at that time into
     the trial, which must fall in the rub: the stack a detector must notice changing under its fingers (the
     paper's future work). The labels stay the trial's ``layers``; ``layers_after`` says what was left.
+    ``session``: what the trial shares with the others of its recording session (:class:`World`).
     """
     check_positive("fps", fps)
     overrides = {
@@ -153,7 +156,7 @@ def simulate_trial(
             )
         if layers == 0:
             raise ValueError("remove_layer_at_s needs a layer to remove; this trial has layers=0.")
-    world = World(material, layers, seed, width, height, physics_hz, compression=compression)
+    world = World(material, layers, seed, width, height, physics_hz, compression=compression, session=session)
     p = world.params
     for m in world.motors:
         m.operating_mode = MODE_CURRENT_POSITION

@@ -34,19 +34,20 @@ import math
 
 import numpy as np
 
-from lerobot_densetact.constants import MAX_LAYERS, OPEN_POSE_RAD
+from lerobot_densetact.constants import OPEN_POSE_RAD
 from lerobot_densetact.kinematics import GEOMETRY
 
+from .checks import check_layers, check_material, check_positive, check_resolution
 from .contact_table import ROWS, ContactTable
 from .materials import (
     AREA_LOSS_AT_SLIP,
     GEL,
-    MATERIALS,
     MOTOR,
     REFERENCE_SPEED,
     SLIDE_SPEED,
     SLIP_EVENT_DROP_RATE,
     Material,
+    SessionParams,
     Stack,
     TrialParams,
     drift_params,
@@ -67,41 +68,15 @@ SIDES: tuple[str, str] = ("left", "right")
 _RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 
 
-def check_material(material: str | Material) -> Material:
-    """The :class:`Material` named ``material`` (a :class:`Material` itself passes through)."""
-    if isinstance(material, Material):
-        return material
-    if not isinstance(material, str) or material not in MATERIALS:
-        raise ValueError(f"unknown material {material!r}; allowed: {sorted(MATERIALS)}")
-    return MATERIALS[material]
-
-
-def check_layers(layers: int) -> None:
-    if isinstance(layers, bool) or not isinstance(layers, int | np.integer) or not 0 <= layers <= MAX_LAYERS:
-        raise ValueError(f"layers must be an integer from 0 to {MAX_LAYERS}, got {layers!r}")
-
-
-def check_positive(name: str, value: float, minimum: float = 0.0) -> None:
-    ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
-    if not ok or not math.isfinite(value) or value <= 0 or value < minimum:
-        limit = f">= {minimum:g}" if minimum > 0 else "> 0"
-        raise ValueError(f"{name} must be a finite number {limit}, got {value!r}")
-
-
-def check_resolution(width: int, height: int) -> None:
-    for name, v in (("width", width), ("height", height)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 16:
-            raise ValueError(f"{name} must be an integer >= 16 pixels (default 1024x768), got {v!r}")
-
-
 class World:
     """The gripper, its gels and a stack of ``layers`` sheets of ``material``; see the module docstring.
 
     At construction the gripper is assembled with torque off, resting in the open pose
     [-0.9, 1.8, 0.9, -1.8] rad, the control tables at factory values and the stack between the (not
-    touching) fingertips. ``seed`` draws the trial's physical variation (:func:`sample_params`), and
-    ``session_position`` moves it by the recording session's slow drift (:func:`drift_params`: -0.5 at the
-    session's first trial, +0.5 at its last, times the drift's scale; 0, no drift, by default).
+    touching) fingertips. ``seed`` draws the trial's physical variation (:func:`sample_params`), ``session``
+    what it shares with the other trials of its recording session (:func:`sample_session`; None: a session
+    of its own), and ``session_position`` moves it by the session's slow drift (:func:`drift_params`: -0.5
+    at the session's first trial, +0.5 at its last, times the drift's scale; 0, no drift, by default).
     """
 
     def __init__(
@@ -115,6 +90,7 @@ class World:
         *,
         compression: str = "fast",
         session_position: float = 0.0,
+        session: SessionParams | None = None,
     ) -> None:
         mat = check_material(material)
         check_layers(layers)
@@ -125,7 +101,7 @@ class World:
         self.width, self.height = int(width), int(height)
         self.physics_hz = float(physics_hz)
         self.dt = 1.0 / self.physics_hz
-        self.params: TrialParams = drift_params(sample_params(self.seed), session_position)
+        self.params: TrialParams = drift_params(sample_params(self.seed, session), session_position)
         self.stack = Stack(self.material, int(layers), self.params)
         self.motors: tuple[SimMotor, SimMotor, SimMotor, SimMotor] = tuple(
             SimMotor(i + 1, a) for i, a in enumerate(OPEN_POSE_RAD)
