@@ -21,7 +21,7 @@ the stack). A model that has learned the stack scores the same on both recording
 the drift loses accuracy on the interleaved one, and the probe beats chance on the blocked one.
 
 Simulated, the two recordings are made by ``densetact simulate --order=blocked|interleaved --drift=...
---sessions=...`` (the drift: ``sim.materials.SessionDrift``; the sessions: ``sim.materials.SessionParams``)
+--sessions=...`` (the drift: ``sim.materials.SessionDrift``; the sessions: ``sim.materials.RecordingSession``)
 with different seeds, so no trial is in both, then prepared:
 
     .venv/bin/python benchmarks/bench_confound.py --simulate data/confound --episodes-per-class 30 \\

@@ -3,7 +3,7 @@ far the gels' modulus wanders from trial to trial inside it.
 
     python benchmarks/bench_sessions.py [--seeds 20] [--sessions 2] [--workers 2]
 
-The trials of a session share its lab temperature, hence the gels' modulus (``sim.materials.SessionParams``:
+The trials of a session share its lab temperature, hence the gels' modulus (``sim.materials.RecordingSession``:
 drawn once a session with the 8 % spread that a 15-30 degC lab gives silicone, at ~1 % per degC). How far a
 trial's modulus still wanders inside a session has no measurement on record (``WITHIN_SESSION_MODULUS``, 1 %,
 is an assumption), so this reports the contrast at several wanders instead of resting on one. The contrast
@@ -26,7 +26,7 @@ import numpy as np
 from common import RESULTS, machine, provenance, save, written_by
 
 from lerobot_densetact.sim import simulate_trial
-from lerobot_densetact.sim.materials import sample_session
+from lerobot_densetact.sim.materials import sample_recording_session
 
 MATERIALS = ("cloth", "paper")
 LAYERS = (1, 2, 3)
@@ -35,11 +35,13 @@ OWN = "own"  # every trial a session of its own
 
 
 def closing_angle_mrad(job: tuple) -> float:
-    material, layers, seed, session_seed, wander = job
+    material, layers, seed, recording_session_seed, wander = job
     session = None
     if wander != OWN:
-        session = dataclasses.replace(sample_session(session_seed), within_session_modulus=wander)
-    trial = simulate_trial(material, layers, seed, render=False, session=session)
+        session = dataclasses.replace(
+            sample_recording_session(recording_session_seed), within_session_modulus=wander
+        )
+    trial = simulate_trial(material, layers, seed, render=False, recording_session=session)
     rub = trial.rub()
     return 1e3 * float(np.mean(trial.joint_pos[rub, 2] - trial.joint_pos[rub, 0]))
 

@@ -21,13 +21,13 @@ from lerobot_densetact.eval.baseline import PRE_CONTACT_FEATURES, confound_probe
 from lerobot_densetact.eval.metrics import pair_accuracy, pair_correct
 from lerobot_densetact.sim import World
 from lerobot_densetact.sim.materials import (
+    RECORDING_SESSION_FIELDS,
     SESSION_DRIFT,
-    SESSION_FIELDS,
     WRENCH_BIAS_FRACTION,
     WRENCH_RANGE,
     drift_params,
     sample_params,
-    sample_session,
+    sample_recording_session,
 )
 from lerobot_densetact.teleoperators.densetact_rub import DenseTactRubConfig
 
@@ -58,9 +58,9 @@ def test_a_world_late_in_a_drifting_session_draws_the_drifted_parameters():
 
 
 def test_a_session_shares_its_nuisance_draws_and_each_trial_keeps_its_own():
-    session = sample_session(99)
+    session = sample_recording_session(99)
     a, b = sample_params(1, session), sample_params(2, session)
-    for name in set(SESSION_FIELDS) - {"gel_modulus_scale"}:
+    for name in set(RECORDING_SESSION_FIELDS) - {"gel_modulus_scale"}:
         assert getattr(a, name) == getattr(b, name) == getattr(session, name), name
     # The gels' modulus wanders a little from trial to trial within the session (WITHIN_SESSION_MODULUS).
     for trial in (a, b):
@@ -73,8 +73,8 @@ def test_a_session_shares_its_nuisance_draws_and_each_trial_keeps_its_own():
     for name in ("friction_interface", "memory_scale", "placement_m", "noise_seed"):
         assert getattr(a, name) == getattr(alone, name) != getattr(b, name), name
     # Sessions differ as trials of sessions of their own do: another session, other draws.
-    assert sample_session(98).gel_modulus_scale != session.gel_modulus_scale
-    assert World("cloth", 2, 1, width=64, height=48, session=session).params == a
+    assert sample_recording_session(98).gel_modulus_scale != session.gel_modulus_scale
+    assert World("cloth", 2, 1, width=64, height=48, recording_session=session).params == a
 
 
 def config(**kw) -> SimulateConfig:

@@ -15,7 +15,7 @@ The parts folder, the manifest and the merge are :mod:`lerobot_densetact.data.si
 
 The trials are recorded class by class (``--order=blocked``, as a person does) or taking turns
 (``--order=interleaved``), in ``--sessions`` recording sessions that cut that order into runs of trials
-sharing a lab temperature, lighting and camera gain (``sim.materials.SessionParams``); with ``--drift`` the
+sharing a lab temperature, lighting and camera gain (``sim.materials.RecordingSession``); with ``--drift`` the
 sensors drift within a session as its trials go by (``sim.materials.SessionDrift``). Which classes share a
 session is the recording order's, as for the confound probe (``benchmarks/bench_confound.py``).
 """
@@ -67,8 +67,8 @@ from lerobot_densetact.robots.densetact_gripper import (
     DenseTactSimConfig,
 )
 from lerobot_densetact.sim import MATERIALS
-from lerobot_densetact.sim.materials import sample_session
-from lerobot_densetact.sim.session import session_seed, trial_seed
+from lerobot_densetact.sim.materials import sample_recording_session
+from lerobot_densetact.sim.session import recording_session_seed, trial_seed
 from lerobot_densetact.teleoperators.densetact_rub import DenseTactRub, DenseTactRubConfig
 
 logger = logging.getLogger(__name__)
@@ -114,7 +114,7 @@ class SimulateConfig:
     # Trials recorded per layer count.
     episodes_per_class: int = 8
     # Seed of the run: each trial's seed is derived from it and the trial alone (sim.session.trial_seed), and
-    # each recording session's from it and the session (sim.session.session_seed).
+    # each recording session's from it and the session (sim.session.recording_session_seed).
     seed: int = 0
     # Tactile image width (px). The real sensor gives 1024x768; flow is always expressed at that scale.
     width: int = 1024
@@ -137,7 +137,7 @@ class SimulateConfig:
     order: str = "blocked"
     # Recording sessions the trials are cut into, in recording order, as equal as they divide: a session's
     # trials share its gels' modulus (the lab's temperature, within 1 % of each other), friction's humidity
-    # factor, lighting, camera gain and the wrench network's error (sim.materials.SessionParams), which
+    # factor, lighting, camera gain and the wrench network's error (sim.materials.RecordingSession), which
     # differ between sessions as between trials of sessions of their own. 0: every trial is a session of
     # its own, and a --drift runs over the whole recording.
     sessions: int = 0
@@ -374,8 +374,10 @@ def record_trials(
                     layers,
                     trial_seed(cfg.seed, cfg.material, layers, episode),
                     session_position=positions[(layers, episode)],
-                    session=(
-                        sample_session(session_seed(cfg.seed, cfg.material, sessions[(layers, episode)]))
+                    recording_session=(
+                        sample_recording_session(
+                            recording_session_seed(cfg.seed, cfg.material, sessions[(layers, episode)])
+                        )
                         if cfg.sessions
                         else None
                     ),

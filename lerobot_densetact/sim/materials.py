@@ -242,10 +242,10 @@ WITHIN_SESSION_MODULUS = 0.01
 
 
 @dataclass(frozen=True)
-class SessionParams:
-    """What the trials of one recording session share (:func:`sample_session`): the lab's temperature (hence
-    the gels' modulus), its humidity and the surfaces' cleanliness (the friction's common factor), the
-    lighting and the cameras' gain, and the wrench network's calibration error."""
+class RecordingSession:
+    """What the trials of one recording session share (:func:`sample_recording_session`): the lab's
+    temperature (hence the gels' modulus), its humidity and the surfaces' cleanliness (the friction's common
+    factor), the lighting and the cameras' gain, and the wrench network's calibration error."""
 
     friction_common: float
     gel_modulus_scale: tuple[float, float]
@@ -259,7 +259,7 @@ class SessionParams:
 
 
 # The trial's parameters a session shares.
-SESSION_FIELDS = (
+RECORDING_SESSION_FIELDS = (
     "friction_common",
     "gel_modulus_scale",
     "wrench_gain",
@@ -270,17 +270,17 @@ SESSION_FIELDS = (
 )
 
 
-def sample_session(seed: int) -> SessionParams:
+def sample_recording_session(seed: int) -> RecordingSession:
     """One recording session's shared parameters, from ``seed``: those a trial of its own session draws
     from that seed, so they vary between sessions as they vary between such trials."""
     params = sample_params(seed)
-    return SessionParams(**{k: getattr(params, k) for k in SESSION_FIELDS})
+    return RecordingSession(**{k: getattr(params, k) for k in RECORDING_SESSION_FIELDS})
 
 
-def sample_params(seed: int, session: SessionParams | None = None) -> TrialParams:
-    """Draw one trial's random physical parameters from ``seed``: with ``session``, the session's shared
-    ones (:class:`SessionParams`, each gel's modulus wandering by the session's ``within_session_modulus``),
-    else every one of its own (a session of one trial).
+def sample_params(seed: int, recording_session: RecordingSession | None = None) -> TrialParams:
+    """Draw one trial's random physical parameters from ``seed``: with ``recording_session``, the ones its
+    session shares (:class:`RecordingSession`, each gel's modulus wandering by the session's
+    ``within_session_modulus``), else every one of its own (a session of one trial).
 
     Ranges and their reasons:
 
@@ -301,7 +301,7 @@ def sample_params(seed: int, session: SessionParams | None = None) -> TrialParam
     * LEDs: +-6 % per LED (log-normal; LED current and temperature), +-4 % overall exposure.
     * sensor noise: 1.5 to 3 counts (8-bit) of Gaussian noise, a typical small USB camera at low gain.
 
-    A session (:class:`SessionParams`) shares the friction's common factor, the gels' modulus, the wrench
+    A session (:class:`RecordingSession`) shares the friction's common factor, the gels' modulus, the wrench
     estimate's gain and offset, the LEDs, the exposure and the noise level; each trial draws the rest (the
     friction and memory of each interface, the placement, the frames' noise).
     """
@@ -335,10 +335,11 @@ def sample_params(seed: int, session: SessionParams | None = None) -> TrialParam
         noise_dn=noise_dn,  # type: ignore[arg-type]
         noise_seed=noise_seed,
     )
-    if session is None:
+    if recording_session is None:
         return params
+    session = recording_session
     wander = np.exp(rng.normal(0.0, session.within_session_modulus, 2))
-    shared = {k: getattr(session, k) for k in SESSION_FIELDS}
+    shared = {k: getattr(session, k) for k in RECORDING_SESSION_FIELDS}
     shared["gel_modulus_scale"] = tuple(
         float(v * w) for v, w in zip(session.gel_modulus_scale, wander, strict=True)
     )

@@ -23,7 +23,7 @@ from lerobot_densetact.recording import current_record_loop_call
 
 from . import faults
 from .driver_timing import fit_driver_timing
-from .materials import SessionParams
+from .materials import RecordingSession
 from .virtual_dynamixel import VirtualDynamixelBus, leave_realtime_scheduling
 from .world import World
 
@@ -49,7 +49,7 @@ def trial_seed(seed: int, material: str, layers: int, episode: int) -> int:
     return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
 
-def session_seed(seed: int, material: str, session: int) -> int:
+def recording_session_seed(seed: int, material: str, session: int) -> int:
     """A seed per recording session (``densetact simulate --sessions``), apart from every trial's."""
     entropy = [seed, session, sum(ord(c) for c in material), 0x5E55]
     return int(np.random.SeedSequence(entropy).generate_state(1)[0])
@@ -189,11 +189,11 @@ class SimSession:
         layers: int,
         seed: int,
         session_position: float = 0.0,
-        session: SessionParams | None = None,
+        recording_session: RecordingSession | None = None,
     ) -> None:
         """Put a fresh stack in the gripper (a new trial), keeping the motors' configuration, as a person
-        re-placing the cloth between episodes would; ``session`` is what the trial shares with the others of
-        its recording session and ``session_position`` its place in it, drifting (``World``)."""
+        re-placing the cloth between episodes would; ``recording_session`` is what the trial shares with the
+        others of its recording session and ``session_position`` its place in it, drifting (``World``)."""
         with self.lock:
             old = self.world
             self.world = World(
@@ -204,7 +204,7 @@ class SimSession:
                 height=self.height,
                 physics_hz=self.physics_hz,
                 session_position=session_position,
-                session=session,
+                recording_session=recording_session,
             )
             self._world_t0 = self.now()
             self.removed, self.removed_at_clock_s = False, None

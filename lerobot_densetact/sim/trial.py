@@ -10,7 +10,7 @@ import numpy as np
 
 from ..protocol import PAPER, TrialProtocol
 from .checks import check_positive
-from .materials import Material, SessionParams, TrialParams
+from .materials import Material, RecordingSession, TrialParams
 from .motor import MODE_CURRENT_POSITION, RAD_PER_TICK, rad_to_ticks
 from .world import World
 
@@ -100,7 +100,7 @@ def simulate_trial(
     open_s: float | None = None,
     hold_open_s: float | None = None,
     remove_layer_at_s: float | None = None,
-    session: SessionParams | None = None,
+    recording_session: RecordingSession | None = None,
 ) -> SimulatedTrial:
     """Run one trial of ``protocol`` (:data:`~lerobot_densetact.protocol.PAPER` by default).
 
@@ -127,7 +127,7 @@ def simulate_trial(
     ``remove_layer_at_s`` pulls one sheet out of the stack (:meth:`World.remove_layer`) at that time into
     the trial, which must fall in the rub: the stack a detector must notice changing under its fingers (the
     paper's future work). The labels stay the trial's ``layers``; ``layers_after`` says what was left.
-    ``session``: what the trial shares with the others of its recording session (:class:`World`).
+    ``recording_session``: what the trial shares with the others of its recording session (:class:`World`).
     """
     check_positive("fps", fps)
     overrides = {
@@ -156,7 +156,16 @@ def simulate_trial(
             )
         if layers == 0:
             raise ValueError("remove_layer_at_s needs a layer to remove; this trial has layers=0.")
-    world = World(material, layers, seed, width, height, physics_hz, compression=compression, session=session)
+    world = World(
+        material,
+        layers,
+        seed,
+        width,
+        height,
+        physics_hz,
+        compression=compression,
+        recording_session=recording_session,
+    )
     p = world.params
     for m in world.motors:
         m.operating_mode = MODE_CURRENT_POSITION

@@ -47,7 +47,7 @@ from .materials import (
     SLIDE_SPEED,
     SLIP_EVENT_DROP_RATE,
     Material,
-    SessionParams,
+    RecordingSession,
     Stack,
     TrialParams,
     drift_params,
@@ -73,8 +73,8 @@ class World:
 
     At construction the gripper is assembled with torque off, resting in the open pose
     [-0.9, 1.8, 0.9, -1.8] rad, the control tables at factory values and the stack between the (not
-    touching) fingertips. ``seed`` draws the trial's physical variation (:func:`sample_params`), ``session``
-    what it shares with the other trials of its recording session (:func:`sample_session`; None: a session
+    touching) fingertips. ``seed`` draws the trial's physical variation (:func:`sample_params`), ``recording_session``
+    what it shares with the other trials of its recording session (:func:`sample_recording_session`; None: a session
     of its own), and ``session_position`` moves it by the session's slow drift (:func:`drift_params`: -0.5
     at the session's first trial, +0.5 at its last, times the drift's scale; 0, no drift, by default).
     """
@@ -90,7 +90,7 @@ class World:
         *,
         compression: str = "fast",
         session_position: float = 0.0,
-        session: SessionParams | None = None,
+        recording_session: RecordingSession | None = None,
     ) -> None:
         mat = check_material(material)
         check_layers(layers)
@@ -101,7 +101,7 @@ class World:
         self.width, self.height = int(width), int(height)
         self.physics_hz = float(physics_hz)
         self.dt = 1.0 / self.physics_hz
-        self.params: TrialParams = drift_params(sample_params(self.seed, session), session_position)
+        self.params: TrialParams = drift_params(sample_params(self.seed, recording_session), session_position)
         self.stack = Stack(self.material, int(layers), self.params)
         self.motors: tuple[SimMotor, SimMotor, SimMotor, SimMotor] = tuple(
             SimMotor(i + 1, a) for i, a in enumerate(OPEN_POSE_RAD)
