@@ -127,12 +127,13 @@ class ChangeCalibration:
 
 
 # The simulated sensor's, per material: `benchmarks/bench_change.py --calibrate live` on 40 live unchanged
-# trials a material (10 a class, seeds of their own, frames rendered at 128x96; results/change.md and
-# results/change_paper.md). Per material because paper's slips at a reversal differ from period to period.
+# trials a material (10 a class, seeds of their own, frames rendered at 128x96; cloth's since each gel's
+# partial slip follows its own interface, results/change_live_v3.md; paper's results/change_paper.md). Per
+# material because the sheets' stick-slip differs from period to period, and differently for each.
 # On hardware, calibrate your own (`densetact calibrate-change`): your camera, its size and its lighting
 # are not the simulator's.
 CALIBRATIONS: dict[str, ChangeCalibration] = {
-    "cloth": ChangeCalibration(joint_threshold=1.000, frame_ratio_threshold=1.892),
+    "cloth": ChangeCalibration(joint_threshold=1.000, frame_ratio_threshold=3.448),
     "paper": ChangeCalibration(joint_threshold=2.609, frame_ratio_threshold=4.326),
 }
 
