@@ -136,10 +136,11 @@ class SimulateConfig:
     # classes take turns). It decides which classes share a recording session (--sessions) and a drift.
     order: str = "blocked"
     # Recording sessions the trials are cut into, in recording order, as equal as they divide: a session's
-    # trials share its gels' modulus (the lab's temperature, within 1 % of each other), friction's humidity
-    # factor, lighting, camera gain and the wrench network's error (sim.materials.RecordingSession), which
-    # differ between sessions as between trials of sessions of their own. 0: every trial is a session of
-    # its own, and a --drift runs over the whole recording.
+    # trials share its gels' modulus (the lab's temperature; each trial wanders from it by
+    # sim.materials.WITHIN_SESSION_MODULUS), friction's humidity factor, lighting, camera gain and the wrench
+    # network's error (sim.materials.RecordingSession), which differ between sessions as between trials of
+    # sessions of their own. 0: every trial is a session of its own, and a --drift runs over the whole
+    # recording.
     sessions: int = 0
     # The recording session's slow drift of the sensors' nuisance parameters (gel temperature, LED output,
     # the wrench network's offsets, humidity; `sim.materials.SessionDrift`), as a multiple of its nominal
