@@ -73,10 +73,11 @@ class World:
 
     At construction the gripper is assembled with torque off, resting in the open pose
     [-0.9, 1.8, 0.9, -1.8] rad, the control tables at factory values and the stack between the (not
-    touching) fingertips. ``seed`` draws the trial's physical variation (:func:`sample_params`), ``recording_session``
-    what it shares with the other trials of its recording session (:func:`sample_recording_session`; None: a session
-    of its own), and ``session_position`` moves it by the session's slow drift (:func:`drift_params`: -0.5
-    at the session's first trial, +0.5 at its last, times the drift's scale; 0, no drift, by default).
+    touching) fingertips. ``seed`` draws the trial's physical variation (:func:`sample_params`),
+    ``recording_session`` what it shares with the other trials of its recording session
+    (:func:`sample_recording_session`; None: a session of its own), and ``session_position`` moves it by the
+    session's slow drift (:func:`drift_params`: -0.5 at the session's first trial, +0.5 at its last, times
+    the drift's scale; 0, no drift, by default).
     """
 
     def __init__(
