@@ -377,6 +377,7 @@ def main() -> None:
     materials = args.materials.split(",")
     calibrate, test = args.calibrate.split(","), [w for w in args.test.split(",") if w]
     t_start, load0 = time.time(), os.getloadavg()
+    started_at = provenance()  # the commit the trials ran at, not one committed while they ran
 
     jobs = []
     for material in materials:
@@ -413,7 +414,7 @@ def main() -> None:
     print(f"ran in {time.time() - t_start:.0f} s", flush=True)
 
     report: dict = {
-        **provenance(),
+        **started_at,
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",
         "load_average_start": [round(v, 2) for v in load0],
         "within_s": WITHIN_S,
