@@ -289,7 +289,7 @@ def test_each_gel_slips_partially_by_the_friction_it_touches(rubs: dict) -> None
                         material,
                         layers,
                     )
-    # Silk on silk (mu0 0.20) slides far below gel on silk (0.60): the gels stay near their linear
+    # Silk on silk (mu0 0.20) slides far below gel on silk (0.56): the gels stay near their linear
     # compliance (r ~ 0.35, a gain near 1.07). The weakest interface's friction would put them at the onset
     # of full slip (a gain of 1.5 and more), overstating the gels' motion.
     for layers in (2, 3):
