@@ -152,6 +152,10 @@ def summary(result: PolicyServerResult) -> str:
     )
 
 
+# What lerobot-policy-server logs once it listens.
+READY = "Policy server ready"
+
+
 @dataclass
 class RunningPolicyServer:
     """A ``lerobot-policy-server`` started by :func:`run_policy_server`: what it logged since it was ready."""
@@ -184,16 +188,15 @@ def run_policy_server(
     server_bin = Path(sys.executable).parent / "lerobot-policy-server"
     with Path(log_path).open("w") as log:
         process = subprocess.Popen([str(server_bin), f"--config_path={config_path}"], stdout=log, stderr=log)
+    server = RunningPolicyServer(process, Path(log_path), ready_at=0)
     try:
-        deadline = time.monotonic() + ready_timeout_s
-        while "Policy server ready" not in (text := Path(log_path).read_text()):
-            if process.poll() is not None or time.monotonic() > deadline:
-                raise DenseTactError(
-                    f"lerobot-policy-server did not start within {ready_timeout_s:.0f} s "
-                    f"(exit code {process.poll()}); its log, {log_path}, ends:\n{text[-4000:]}"
-                )
-            time.sleep(0.5)
-        yield RunningPolicyServer(process, Path(log_path), len(text))
+        if not server.wait_for(READY, ready_timeout_s):
+            raise DenseTactError(
+                f"lerobot-policy-server did not start within {ready_timeout_s:.0f} s "
+                f"(exit code {process.poll()}); its log, {log_path}, ends:\n{server.log()[-4000:]}"
+            )
+        server.ready_at = server.log().index(READY) + len(READY)
+        yield server
     finally:
         process.terminate()
         process.wait(timeout=60)

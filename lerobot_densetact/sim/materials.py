@@ -258,15 +258,9 @@ class RecordingSession:
     within_session_modulus: float = WITHIN_SESSION_MODULUS
 
 
-# The trial's parameters a session shares.
-RECORDING_SESSION_FIELDS = (
-    "friction_common",
-    "gel_modulus_scale",
-    "wrench_gain",
-    "wrench_bias",
-    "led_gain",
-    "exposure",
-    "noise_dn",
+# The trial's parameters a session shares: those of its fields a trial has too.
+RECORDING_SESSION_FIELDS = tuple(
+    f for f in RecordingSession.__dataclass_fields__ if f in TrialParams.__dataclass_fields__
 )
 
 
