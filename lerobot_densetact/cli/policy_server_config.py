@@ -191,9 +191,15 @@ def run_policy_server(
     server = RunningPolicyServer(process, Path(log_path), ready_at=0)
     try:
         if not server.wait_for(READY, ready_timeout_s):
+            code = process.poll()
+            why = (
+                f"exited with code {code}"
+                if code is not None
+                else f"was not ready in {ready_timeout_s:.0f} s"
+            )
             raise DenseTactError(
-                f"lerobot-policy-server did not start within {ready_timeout_s:.0f} s "
-                f"(exit code {process.poll()}); its log, {log_path}, ends:\n{server.log()[-4000:]}"
+                f"lerobot-policy-server --config_path={config_path} {why}; its log, {log_path}, ends:\n"
+                f"{server.log()[-4000:]}"
             )
         server.ready_at = server.log().index(READY) + len(READY)
         yield server
