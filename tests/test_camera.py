@@ -255,9 +255,10 @@ def test_frames_carry_the_drivers_capture_times():
             intervals.append(camera.frame_interval_s)
         assert camera.source.clock == "driver"
         # whole numbers of the camera's true period (a frame the reader skipped makes two): the driver's
-        # stamps, where arrival times would scatter with the reader thread's timing
+        # stamps, where arrival times would scatter with the reader thread's timing. Whole to 1e-4: a stamp
+        # difference divided by the period can land a float's width under a whole number (0.9999999999).
         periods = np.array(intervals) / (FRAME_PERIOD_MS / 1000)
-        assert np.all(periods >= 1) and np.allclose(periods, np.round(periods), atol=1e-4)
+        assert np.all(np.round(periods) >= 1) and np.allclose(periods, np.round(periods), atol=1e-4)
         assert 1 in np.round(periods)
         assert camera.reference_capture_s is not None and camera.frame_capture_s > camera.reference_capture_s
     finally:
