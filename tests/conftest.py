@@ -1,7 +1,8 @@
-"""Datasets and a checkpoint that several test modules share, each built once per session.
+"""Datasets and a checkpoint that several test modules share, each built once per test run.
 
 Building them takes most of the time of the tests that use them (``small_checkpoint`` runs
-``lerobot-train``), hence session scope.
+``lerobot-train``), hence session scope; under pytest-xdist (``-n 2``) the workers share them too
+(:func:`built_once`), so that no worker builds again what another built.
 """
 
 import os
@@ -9,6 +10,7 @@ import shutil
 import socket
 import subprocess
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 # LeRobot reads a dataset's parquet files through `datasets.Dataset.from_parquet`, which keeps an Arrow copy
@@ -64,11 +66,32 @@ def ordinary_scheduling():
     leave_realtime_scheduling()
 
 
+def built_once(tmp_path_factory, name: str, build: Callable[[Path], Path]) -> Path:
+    """``build(folder)``'s path, built in a folder ``name`` once for the whole run: the first pytest-xdist
+    worker to ask builds it while the others wait on its lock, then each reads it (the tests treat these
+    folders as read-only). Without xdist, a session fixture alone would do the same."""
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the run's folder, which holds each worker's own
+    folder, built = base / "shared" / name, base / "shared" / f"{name}.built"
+    folder.parent.mkdir(exist_ok=True)
+    with FileLock(f"{folder}.lock"):
+        if not built.is_file():
+            shutil.rmtree(folder, ignore_errors=True)  # what a failed build left
+            folder.mkdir()
+            built.write_text(str(build(folder)))
+    return Path(built.read_text())
+
+
 @pytest.fixture(scope="session")
 def small_dataset(tmp_path_factory) -> Path:
     """A prepared fixture dataset, ``local/small``: 3 trials a class of 20 frames, split 50/25/25."""
-    root = tmp_path_factory.mktemp("datasets") / "small"
-    return make_prepared_dataset(root, FixtureSpec(episodes_per_class=3, frames=20), repo_id="local/small")
+    spec = FixtureSpec(episodes_per_class=3, frames=20)
+    return built_once(
+        tmp_path_factory, "small", lambda folder: make_prepared_dataset(folder / "small", spec, "local/small")
+    )
 
 
 @pytest.fixture(scope="session")
@@ -83,7 +106,12 @@ def noflow_dataset(tmp_path_factory) -> Path:
 def small_checkpoint(tmp_path_factory, small_dataset) -> Path:
     """The last checkpoint (``pretrained_model``) of 6 ``lerobot-train`` steps on ``small_dataset``, which
     also saved steps 2 and 4; its output is saved beside ``checkpoints`` as ``train_log.txt``."""
-    out = tmp_path_factory.mktemp("train") / "small"
+    return built_once(
+        tmp_path_factory, "small_checkpoint", lambda folder: _train_small(folder / "small", small_dataset)
+    )
+
+
+def _train_small(out: Path, small_dataset: Path) -> Path:
     cmd = lerobot_train_command(
         small_dataset,
         out,
@@ -148,41 +176,49 @@ def layer_recording(tmp_path_factory) -> Path:
     from lerobot_densetact.cli.simulate import SimulateConfig, SimulateDatasetConfig, simulate
     from lerobot_densetact.teleoperators.densetact_rub import DenseTactRubConfig
 
-    root = tmp_path_factory.mktemp("layers") / "layer_sim"
-    dataset = SimulateDatasetConfig(
-        repo_id="local/layer_sim", root=root, video=False, num_image_writer_threads_per_camera=0
-    )
-    simulate(
-        SimulateConfig(
-            dataset=dataset,
-            layers=[1],
-            episodes_per_class=3,
-            seed=3,
-            num_workers=1,
-            teleop=DenseTactRubConfig(**LAYER_TRIAL),
-            **LAYER_SIZE,
+    def build(folder: Path) -> Path:
+        root = folder / "layer_sim"
+        dataset = SimulateDatasetConfig(
+            repo_id="local/layer_sim", root=root, video=False, num_image_writer_threads_per_camera=0
         )
-    )
-    return root
+        simulate(
+            SimulateConfig(
+                dataset=dataset,
+                layers=[1],
+                episodes_per_class=3,
+                seed=3,
+                num_workers=1,
+                teleop=DenseTactRubConfig(**LAYER_TRIAL),
+                **LAYER_SIZE,
+            )
+        )
+        return root
+
+    return built_once(tmp_path_factory, "layer_recording", build)
 
 
 @pytest.fixture(scope="session")
-def layer_detector(layer_recording) -> Path:
+def layer_detector(tmp_path_factory, layer_recording) -> Path:
     """A tiny layer_classifier (flow and joints, no wrench) after 8 steps on the prepared recording: all its
     trials hold 1 layer, so it answers 1 layer, which makes the gate's decisions known in advance."""
+    return built_once(
+        tmp_path_factory, "layer_detector", lambda folder: _train_detector(folder, layer_recording)
+    )
+
+
+def _train_detector(out: Path, layer_recording: Path) -> Path:
     from lerobot_densetact.cli.options import DatasetRef
-    from lerobot_densetact.cli.prepare import PrepareConfig, prepare
+    from lerobot_densetact.cli.prepare import PrepareConfig, PreparedDatasetRef, prepare
 
     prepared = prepare(
         PrepareConfig(
             DatasetRef("local/layer_sim", layer_recording),
+            PreparedDatasetRef("local/layer_sim_flow", str(out / "layer_sim_flow")),
             flow_method="farneback_quarter",
             num_workers=1,
             progress=False,
         )
     )
-    out = layer_recording.parent / "detector"
-    out.mkdir()
     cmd = lerobot_train_command(
         prepared.root,
         out / "run",
@@ -204,26 +240,34 @@ def layer_detector(layer_recording) -> Path:
 
 
 @pytest.fixture(scope="session")
-def layer_dataset(layer_recording, layer_detector) -> Path:
+def layer_dataset(tmp_path_factory, layer_recording, layer_detector) -> Path:
     """The recording with ``observation.environment_state`` from the detector and, as lerobot-rollout will
     give it, only the joints' .pos as ``observation.state`` (``densetact add-layers --rollout_state=true``)."""
-    from lerobot_densetact.cli.add_layers import AddLayersConfig, add_layers
+    from lerobot_densetact.cli.add_layers import AddLayersConfig, LayersDatasetRef, add_layers
     from lerobot_densetact.cli.options import DatasetRef
 
-    source = DatasetRef("local/layer_sim", layer_recording)
-    cfg = AddLayersConfig(source, detector_path=str(layer_detector), rollout_state=True, progress=False)
-    return add_layers(cfg).root
+    def build(folder: Path) -> Path:
+        source = DatasetRef("local/layer_sim", layer_recording)
+        output = LayersDatasetRef("local/layer_sim_layers", str(folder / "layer_sim_layers"))
+        cfg = AddLayersConfig(
+            source, output, detector_path=str(layer_detector), rollout_state=True, progress=False
+        )
+        return add_layers(cfg).root
+
+    return built_once(tmp_path_factory, "layer_dataset", build)
 
 
 @pytest.fixture(scope="session")
-def layer_act(layer_dataset) -> Path:
+def layer_act(tmp_path_factory, layer_dataset) -> Path:
     """A tiny ACT after 4 lerobot-train steps on the tactile images, the joints and the layer feature."""
+    return built_once(tmp_path_factory, "layer_act", lambda folder: _train_act(folder, layer_dataset))
+
+
+def _train_act(out: Path, layer_dataset: Path) -> Path:
     import sys
 
     from lerobot_densetact.cli.options import tracking_off_flag
 
-    out = layer_dataset.parent / "act"
-    out.mkdir()
     cmd = [
         str(Path(sys.executable).with_name("lerobot-train")),
         "--policy.type=act",

@@ -634,3 +634,31 @@ def test_prepare_can_split_by_the_papers_rule(tmp_path):
     assert split["by_class"]["1"] == {"train": [10, 11], "val": [12], "test": [13]}
     with pytest.raises(DenseTactError, match="--split_rule"):
         PrepareConfig(DatasetRef("local/rec", rec), split_rule="random")
+
+
+def test_workers_run_at_most_ahead_of_the_writer():
+    """Flows the writer has not taken yet are bounded: Executor.map would run every job while it writes."""
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from lerobot_densetact.data.prepare import bounded_map
+
+    lock, started = threading.Lock(), []
+
+    def job(i):
+        with lock:
+            started.append(i)
+        return i * i
+
+    consumed, most_ahead = [], 0
+    with ThreadPoolExecutor(2) as pool:
+        for result in bounded_map(pool, job, range(20), ahead=4):
+            consumed.append(result)
+            time.sleep(0.01)  # the writer is slower than the workers
+            with lock:
+                most_ahead = max(most_ahead, len(started) - len(consumed))
+    assert consumed == [i * i for i in range(20)]  # all of them, in order
+    assert most_ahead <= 4
+    with pytest.raises(ValueError, match="ahead"):
+        next(bounded_map(None, job, range(3), ahead=0))

@@ -29,9 +29,11 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass, field
+from itertools import islice
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -179,6 +181,23 @@ def compute_episode_flows(job: EpisodeJob) -> tuple[int, dict[str, np.ndarray], 
         flows[FLOW_FEATURES[sensor]] = out
         stats[FLOW_FEATURES[sensor]] = channel_stats(out)
     return job.episode_index, flows, sizes, stats
+
+
+def bounded_map(pool: Executor, fn: Callable, items: Iterable, ahead: int) -> Iterator:
+    """``pool.map(fn, items)``, in order, with at most ``ahead`` calls submitted and not yet consumed.
+
+    ``Executor.map`` submits every call at once, so results that the workers finish faster than the caller
+    consumes them pile up: in :func:`write_flow_dataset` each is an episode's flow (about 50 MB at 255
+    frames), and the pile grew with the dataset. The next call is submitted before a result is handed
+    over, so the workers stay busy while the caller works."""
+    if ahead < 1:
+        raise ValueError(f"ahead must be at least 1, not {ahead}.")
+    items = iter(items)
+    pending = deque(pool.submit(fn, item) for item in islice(items, ahead))
+    while pending:
+        result = pending.popleft().result()
+        pending.extend(pool.submit(fn, item) for item in islice(items, 1))
+        yield result
 
 
 def _init_worker() -> None:
@@ -338,7 +357,7 @@ def write_flow_dataset(
     pool = None
     if workers > 1:
         pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker)
-        results = pool.map(compute_episode_flows, jobs)
+        results = bounded_map(pool, compute_episode_flows, jobs, ahead=2 * workers)
     else:
         _init_worker()
         results = map(compute_episode_flows, jobs)
