@@ -11,12 +11,15 @@ path.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
 import shlex
 import subprocess
 import sys
+import threading
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -92,6 +95,55 @@ def save(out: Path, markdown: str, results: dict, default=None) -> str:
     Path(f"{out}.md").write_text(markdown)
     Path(f"{out}.json").write_text(json.dumps(results, indent=2, default=default) + "\n")
     return markdown
+
+
+# ---- memory ---------------------------------------------------------------------------------------------
+
+
+def run_sampled(command: Sequence[str], env: Mapping[str, str] | None = None, every_s: float = 0.1) -> dict:
+    """Run ``command`` (its output discarded, its stderr kept for the error); its seconds and the peaks of
+    its RSS sampled every ``every_s``: its own (``own_mb``), the largest single process's of its tree
+    (``largest_mb``, what ``/usr/bin/time`` reports) and the tree's sum (``tree_mb``). A process that
+    lives less than ``every_s`` may be missed."""
+    import psutil
+
+    start = time.perf_counter()
+    process = subprocess.Popen(
+        list(command), env=None if env is None else dict(env), stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    stderr: list[str] = []
+    drain = threading.Thread(target=lambda: stderr.extend(process.stderr), daemon=True)
+    drain.start()  # a full stderr pipe would stop the command
+    main = psutil.Process(process.pid)
+    own = largest = tree = 0
+    while process.poll() is None:
+        rss = []
+        for p in (main, *_children(main)):
+            with contextlib.suppress(psutil.NoSuchProcess):
+                rss.append(p.memory_info().rss)
+        if rss:
+            own, largest, tree = max(own, rss[0]), max(largest, *rss), max(tree, sum(rss))
+        time.sleep(every_s)
+    drain.join()
+    if process.wait() != 0:
+        raise RuntimeError(f"{shlex.join(command)} failed:\n{''.join(stderr)[-3000:]}")
+    mb = 2**20
+    return {
+        "seconds": time.perf_counter() - start,
+        "own_mb": own / mb,
+        "largest_mb": largest / mb,
+        "tree_mb": tree / mb,
+    }
+
+
+def _children(process) -> list:
+    import psutil
+
+    try:
+        return process.children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
 
 
 # ---- the accuracy tables' statistics --------------------------------------------------------------------

@@ -23,7 +23,13 @@ os.environ["HF_DATASETS_CACHE"] = HF_DATASETS_CACHE
 import pytest  # noqa: E402
 from fixtures.prepared import FixtureSpec, lerobot_train_command, make_prepared_dataset  # noqa: E402
 
+from lerobot_densetact.cli.allocator import keep_freed_blocks  # noqa: E402
 from lerobot_densetact.sim.virtual_dynamixel import leave_realtime_scheduling  # noqa: E402
+
+# The allocator settings that `densetact` applies to itself and to the commands it starts (lerobot-train in
+# the demo): here to the test process and to the lerobot-record and lerobot-train runs the tests start. They
+# change where memory lies, not what is computed (tests/test_allocator.py runs without them).
+keep_freed_blocks()
 
 # Fixtures that simulate a recording or run a training (seconds to a minute and a half each, measured in
 # docs/development.md): the fast lane (`-m "not slow"`) leaves out every test that needs one, as it leaves

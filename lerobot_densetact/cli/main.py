@@ -3,6 +3,8 @@
 import importlib
 import sys
 
+from lerobot_densetact.cli.allocator import keep_freed_blocks
+
 COMMANDS = {
     "demo": "simulate, prepare, train and evaluate on the built-in simulator (the main job)",
     "simulate": "record a labelled LeRobotDataset of simulated trials, every class",
@@ -42,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     if command not in COMMANDS:
         print(f"densetact: unknown command {command!r}.\n\n{usage()}", file=sys.stderr)
         raise SystemExit(2)
+    keep_freed_blocks()  # before the command allocates, and inherited by the processes it starts
     return importlib.import_module(f"lerobot_densetact.cli.{command.replace('-', '_')}").main(rest)
 
 
