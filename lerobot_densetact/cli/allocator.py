@@ -2,13 +2,11 @@
 
 glibc serves each allocation above its mmap threshold (128 KiB at start, rising by itself to at most 32 MiB)
 with a fresh ``mmap`` and unmaps it on ``free`` (mallopt(3)), so every such block costs a page fault per
-4 KiB page the first time it is written. A training step's activations and a prepared episode's flow
-(about 50 MB) are larger than that and are allocated and freed again and again: on 2 cores the faults
-took a fifth of the demo's CPU time. With the blocks kept (an mmap threshold of 256 MiB, and freed memory
-given back to the system only above 1 GiB), the results are bit for bit the same: allocation changes where
-memory lies, not what is computed. benchmarks/results/allocator.md measures the time and the peak memory
-both ways.
-"""
+page the first time it is written. A training step's activations and a prepared episode's flow are larger
+than that and are allocated and freed again and again, so the faults are much of the time a step spends in
+the kernel. With the blocks kept (an mmap threshold of 256 MiB, and freed memory given back to the system
+only above 1 GiB) the results are bit for bit the same: allocation changes where memory lies, not what is
+computed. benchmarks/results/demo.md measures the time and the peak memory both ways."""
 
 import ctypes
 import os
