@@ -34,7 +34,7 @@ LIGHT = ("sim", "tactile", "protocol", "hub", "kinematics", "constants", "errors
 # another policy and the detector, which reads the classifier.
 OWN_UNITS = ("policies.layer_gate",)
 # Modules of cli/ that are no command: what every command shares.
-CLI_SHARED = {"command", "options", "main"}
+CLI_SHARED = {"command", "options", "main", "allocator"}
 
 
 def _module_name(path: Path) -> str:
