@@ -33,8 +33,10 @@ def keep_freed_blocks() -> bool:
     mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
     if mallopt is None:  # not glibc
         return False
+    applied = True
     for name, (param, value) in SETTINGS.items():
-        if not mallopt(param, value):
-            return False
-        os.environ[name] = str(value)
-    return True
+        if mallopt(param, value):
+            os.environ[name] = str(value)
+        else:  # a value this glibc refuses: it keeps its own
+            applied = False
+    return applied

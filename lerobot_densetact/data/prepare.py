@@ -188,7 +188,8 @@ def bounded_map(pool: Executor, fn: Callable, items: Iterable, ahead: int) -> It
 
     ``Executor.map`` submits every call at once, so results that the workers finish faster than the caller
     consumes them pile up: in :func:`write_flow_dataset` each is an episode's flow (about 50 MB at 255
-    frames), and the pile grew with the dataset. The next call is submitted before a result is handed
+    frames), and with more workers than the writer keeps pace with the pile would grow with the dataset
+    (docs/results.md#memory-of-densetact-prepare). The next call is submitted before a result is handed
     over, so the workers stay busy while the caller works."""
     if ahead < 1:
         raise ValueError(f"ahead must be at least 1, not {ahead}.")
