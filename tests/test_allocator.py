@@ -49,7 +49,7 @@ def test_freed_blocks_are_reused_here_and_in_the_processes_started():
     off, faults_off, child_off = probe(DENSETACT_MALLOC_TUNING="0")
     assert applied and child == str(256 * 2**20)
     assert not off and child_off == "None"
-    # glibc's defaults map each 40 MB array afresh (here about 900 faults each, with transparent huge pages);
+    # glibc's defaults map each 40 MB array afresh (400 to 900 faults each on the machine this was written on);
     # kept, the block is faulted in once
     assert faults_off > 10_000 and faults < faults_off / 20, (faults, faults_off)
 
