@@ -9,26 +9,36 @@ import sys
 import pytest
 
 # Allocates and frees a 40 MB array 100 times (about a training step's activations); prints whether the
-# settings were applied, the page faults the loop took, and what a child process sees of them.
+# settings were applied, the bytes glibc held in mmapped blocks while one array was alive (mallinfo2's
+# hblkhd), the page faults the loop took, and what a child process sees of the settings.
 PROBE = """
-import os, resource, subprocess, sys
+import ctypes, os, resource, subprocess, sys
 import numpy as np
 from lerobot_densetact.cli.allocator import keep_freed_blocks
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost"
+    )]
+
+mallinfo2 = ctypes.CDLL(None).mallinfo2
+mallinfo2.restype = MallInfo2
 applied = keep_freed_blocks()
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(100):
     a = np.ones((8, 50, 2, 96, 128), np.float32)
+    mapped = mallinfo2().hblkhd
     del a
 faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
 child = subprocess.run(
     [sys.executable, "-c", "import os; print(os.environ.get('MALLOC_MMAP_THRESHOLD_'))"],
     capture_output=True, text=True, check=True,
 ).stdout.strip()
-print(applied, faults, child)
+print(applied, mapped, faults, child)
 """
 
 
-def probe(**env: str) -> tuple[bool, int, str]:
+def probe(**env: str) -> tuple[bool, int, int, str]:
     clean = {
         k: v for k, v in os.environ.items() if not k.startswith(("MALLOC_", "GLIBC_TUNABLES", "DENSETACT_"))
     }
@@ -40,21 +50,23 @@ def probe(**env: str) -> tuple[bool, int, str]:
         check=True,
         timeout=120,
     ).stdout.split()
-    return out[0] == "True", int(out[1]), out[2]
+    return out[0] == "True", int(out[1]), int(out[2]), out[3]
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_freed_blocks_are_reused_here_and_in_the_processes_started():
-    applied, faults, child = probe()
-    off, faults_off, child_off = probe(DENSETACT_MALLOC_TUNING="0")
+    applied, mapped, faults, child = probe()
+    off, mapped_off, faults_off, child_off = probe(DENSETACT_MALLOC_TUNING="0")
     assert applied and child == str(256 * 2**20)
     assert not off and child_off == "None"
-    # glibc's defaults map each 40 MB array afresh (400 to 900 faults each on the machine this was written on);
-    # kept, the block is faulted in once
-    assert faults_off > 10_000 and faults < faults_off / 20, (faults, faults_off)
+    # glibc's own settings map each 40 MB array afresh and unmap it when freed; kept, it comes from the heap
+    # and the heap keeps it for the next one, so it is faulted in once instead of 100 times
+    assert mapped_off >= 8 * 50 * 2 * 96 * 128 * 4 and mapped < 2**20, (mapped, mapped_off)
+    assert faults < faults_off / 2, (faults, faults_off)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_the_users_own_allocator_settings_stand():
-    applied, faults, child = probe(MALLOC_TRIM_THRESHOLD_="4096")
+    applied, mapped, _, child = probe(MALLOC_TRIM_THRESHOLD_="4096")
     assert not applied and child == "None"
+    assert mapped >= 8 * 50 * 2 * 96 * 128 * 4  # glibc's mmap threshold, not ours
