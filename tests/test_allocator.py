@@ -21,13 +21,14 @@ class MallInfo2(ctypes.Structure):
         "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost"
     )]
 
-mallinfo2 = ctypes.CDLL(None).mallinfo2
-mallinfo2.restype = MallInfo2
+mallinfo2 = getattr(ctypes.CDLL(None), "mallinfo2", None)  # glibc 2.33 on
+if mallinfo2 is not None:
+    mallinfo2.restype = MallInfo2
 applied = keep_freed_blocks()
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(100):
     a = np.ones((8, 50, 2, 96, 128), np.float32)
-    mapped = mallinfo2().hblkhd
+    mapped = mallinfo2().hblkhd if mallinfo2 is not None else -1
     del a
 faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
 child = subprocess.run(
@@ -50,6 +51,8 @@ def probe(**env: str) -> tuple[bool, int, int, str]:
         check=True,
         timeout=120,
     ).stdout.split()
+    if out[1] == "-1":
+        pytest.skip("no mallinfo2 (glibc before 2.33)")
     return out[0] == "True", int(out[1]), int(out[2]), out[3]
 
 
