@@ -66,3 +66,8 @@ FPS = 10  # the paper's data rate
 # without system FFmpeg libraries LeRobot's long "torchcodec cannot be loaded" warning. Our code decodes
 # videos itself (data.prepare), so nothing is slower for it.
 VIDEO_BACKEND = "pyav"
+
+# The layer classifier's inputs (``--policy.inputs``): each sensor's flow magnitude, the left sensor's flow
+# direction, the wrench, the joints. Here rather than beside the config, so that checking the flag imports no
+# torch (densetact demo checks it before it starts its steps).
+CLASSIFIER_INPUTS: tuple[str, ...] = ("flow_left", "flow_right", "flow_angle_left", "wrench", "joints")

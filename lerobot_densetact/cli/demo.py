@@ -109,8 +109,8 @@ class DemoConfig:
 
     def __post_init__(self) -> None:
         """Every argument is checked here, before minutes of simulation and before anything is deleted."""
+        from lerobot_densetact.constants import CLASSIFIER_INPUTS
         from lerobot_densetact.data.split import split_counts
-        from lerobot_densetact.policies.layer_classifier.configuration_layer_classifier import INPUTS
         from lerobot_densetact.sim import MATERIALS
         from lerobot_densetact.tactile.flow import FLOW_METHODS
 
@@ -122,10 +122,10 @@ class DemoConfig:
             raise DenseTactError(
                 f"Unknown --flow_method={self.flow_method!r}; choose one of {list(FLOW_METHODS)}."
             )
-        unknown = [name for name in self.policy.inputs if name not in INPUTS]
+        unknown = [name for name in self.policy.inputs if name not in CLASSIFIER_INPUTS]
         if unknown or not self.policy.inputs:
             raise DenseTactError(
-                f"Unknown or empty --policy.inputs {unknown or self.policy.inputs}: choose from {list(INPUTS)}."
+                f"Unknown or empty --policy.inputs {unknown or self.policy.inputs}: choose from {list(CLASSIFIER_INPUTS)}."
             )
         _, n_val, n_test = split_counts(self.episodes_per_class)
         if not (n_val and n_test):

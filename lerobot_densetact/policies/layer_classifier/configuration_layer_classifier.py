@@ -18,6 +18,7 @@ from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import OBS_STATE
 
 from lerobot_densetact.constants import (
+    CLASSIFIER_INPUTS,
     FLOW_FEATURES,
     NUM_CLASSES,
     POSITION_FEATURES,
@@ -35,14 +36,7 @@ LAYER_CLASSIFIER = "layer_classifier"
 
 # Input names (``--policy.inputs``). "flow_angle_left" is the left sensor's flow direction, encoded as the
 # magnitude-weighted unit vector (see modeling_layer_classifier.encode_flow_angle).
-FLOW_LEFT, FLOW_RIGHT, FLOW_ANGLE_LEFT, WRENCH, JOINTS = (
-    "flow_left",
-    "flow_right",
-    "flow_angle_left",
-    "wrench",
-    "joints",
-)
-INPUTS: tuple[str, ...] = (FLOW_LEFT, FLOW_RIGHT, FLOW_ANGLE_LEFT, WRENCH, JOINTS)
+FLOW_LEFT, FLOW_RIGHT, FLOW_ANGLE_LEFT, WRENCH, JOINTS = CLASSIFIER_INPUTS
 BACKBONES: tuple[str, ...] = ("cnn", "cnn_bn", "resnet18")
 HEADS: tuple[str, ...] = ("transformer", "none")
 RECIPES: tuple[str, ...] = ("fast", "paper")
@@ -193,10 +187,10 @@ class LayerClassifierConfig(PreTrainedConfig):
             )
         if self.flow_scale_px <= 0:
             raise DenseTactError(f"flow_scale_px must be > 0, got {self.flow_scale_px}.")
-        unknown = [name for name in self.inputs if name not in INPUTS]
+        unknown = [name for name in self.inputs if name not in CLASSIFIER_INPUTS]
         if unknown or not self.inputs:
             raise DenseTactError(
-                f"Unknown or empty inputs {unknown or self.inputs}: choose from {list(INPUTS)}."
+                f"Unknown or empty inputs {unknown or self.inputs}: choose from {list(CLASSIFIER_INPUTS)}."
             )
         if len(set(self.inputs)) != len(self.inputs):
             raise DenseTactError(f"Duplicate inputs in {self.inputs}.")
