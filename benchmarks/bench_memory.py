@@ -10,7 +10,7 @@ on their values). Each prepare runs as its own process, the way a user types it,
 method; its memory is sampled every 0.1 s with psutil: the main process's RSS, and the sum over it and its
 flow workers. ``Executor.map`` (the baseline) runs in the same run, with ``data.prepare.bounded_map``
 replaced by it: it submits every episode at once, so flows the workers finish faster than the main process
-writes them pile up in it.
+writes them would wait in it (on 2 cores they did not: docs/results.md#memory-of-densetact-prepare).
 """
 
 from __future__ import annotations

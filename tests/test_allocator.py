@@ -73,3 +73,13 @@ def test_the_users_own_allocator_settings_stand():
     applied, mapped, _, child = probe(MALLOC_TRIM_THRESHOLD_="4096")
     assert not applied and child == "None"
     assert mapped >= 8 * 50 * 2 * 96 * 128 * 4  # glibc's mmap threshold, not ours
+
+
+def test_an_unknown_opt_out_value_is_named_with_its_fix(monkeypatch, capsys):
+    from lerobot_densetact.cli.main import main
+
+    monkeypatch.setenv("DENSETACT_MALLOC_TUNING", "maybe")
+    with pytest.raises(SystemExit) as stop:
+        main(["simulate", "--help"])
+    assert stop.value.code == 2
+    assert "DENSETACT_MALLOC_TUNING='maybe' is neither on nor off: set it to 0" in capsys.readouterr().err

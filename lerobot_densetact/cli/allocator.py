@@ -12,6 +12,8 @@ import ctypes
 import os
 import sys
 
+from lerobot_densetact.errors import DenseTactError
+
 # mallopt(3)'s parameters, and the environment variables by which glibc reads the same at a process's start.
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 SETTINGS = {
@@ -20,13 +22,20 @@ SETTINGS = {
 }
 # Set to 0 to keep glibc's own settings (to compare, or where the memory kept matters more than the time).
 OPT_OUT = "DENSETACT_MALLOC_TUNING"
+OFF, ON = ("0", "false", "off", "no"), ("1", "true", "on", "yes", "")
 
 
 def keep_freed_blocks() -> bool:
     """Apply :data:`SETTINGS` to this process and, through the environment, to the processes it starts
     (``lerobot-train``, spawned workers). Does nothing off glibc, where ``DENSETACT_MALLOC_TUNING=0``, or
     where the user set either variable (theirs stands). Returns whether it applied them."""
-    if not sys.platform.startswith("linux") or os.environ.get(OPT_OUT) == "0":
+    choice = os.environ.get(OPT_OUT, "").strip().lower()
+    if choice not in OFF + ON:
+        raise DenseTactError(
+            f"{OPT_OUT}={os.environ[OPT_OUT]!r} is neither on nor off: set it to 0 to keep glibc's own allocator "
+            f"settings, or unset it."
+        )
+    if not sys.platform.startswith("linux") or choice in OFF:
         return False
     if any(name in os.environ for name in SETTINGS) or "GLIBC_TUNABLES" in os.environ:
         return False

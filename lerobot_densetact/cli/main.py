@@ -4,6 +4,7 @@ import importlib
 import sys
 
 from lerobot_densetact.cli.allocator import keep_freed_blocks
+from lerobot_densetact.errors import DenseTactError
 
 COMMANDS = {
     "demo": "simulate, prepare, train and evaluate on the built-in simulator (the main job)",
@@ -44,7 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     if command not in COMMANDS:
         print(f"densetact: unknown command {command!r}.\n\n{usage()}", file=sys.stderr)
         raise SystemExit(2)
-    keep_freed_blocks()  # before the command allocates, and inherited by the processes it starts
+    try:
+        keep_freed_blocks()  # before the command allocates, and inherited by the processes it starts
+    except DenseTactError as err:
+        print(f"densetact {command}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     return importlib.import_module(f"lerobot_densetact.cli.{command.replace('-', '_')}").main(rest)
 
 
